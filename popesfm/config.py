@@ -1,0 +1,74 @@
+"""Configuration dataclasses (one per stage) with defaults, and ``key=value`` overrides from the CLI.
+
+Every stage module defines its own config dataclass next to its code; this module gathers them in
+:class:`Config` so one object (and one ``--set section.key=value`` flag) reaches every constant.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+
+@dataclass
+class ModelConfig:
+    """Which backends run, on which device, and where their weights come from."""
+
+    segmenter: str = "mobilesam"
+    matcher: str = "lightglue-disk"
+    descriptor: str = "sam-pool"
+    device: str = "auto"  # auto = cuda if available, else cpu
+    weights: dict[str, str] = field(default_factory=dict)  # explicit weight paths: {"mobilesam": "/p/x.pt"}
+    allow_download: bool = False  # fetch missing weights from their public URL (needs network)
+    half: bool = True  # half precision on GPU where the backend supports it
+
+
+def _coerce(value: str, current: Any) -> Any:
+    if isinstance(current, bool):
+        v = value.strip().lower()
+        if v in ("1", "true", "yes", "on"):
+            return True
+        if v in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {value!r}")
+    if isinstance(current, int) and not isinstance(current, bool):
+        return int(value)
+    if isinstance(current, float):
+        return float(value)
+    if isinstance(current, (list, tuple, dict)) or current is None:
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
+    return value
+
+
+def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:
+    """Apply ``["section.key=value", ...]`` to a (nested) dataclass config in place and return it.
+
+    Raises ``ValueError`` with a one-line message for an unknown key or a value of the wrong type.
+    """
+    for item in overrides or ():
+        if "=" not in item:
+            raise ValueError(f"override {item!r} is not of the form key=value")
+        path, value = item.split("=", 1)
+        obj = cfg
+        parts = path.strip().split(".")
+        for p in parts[:-1]:
+            if not dataclasses.is_dataclass(obj) or not hasattr(obj, p):
+                raise ValueError(f"unknown config section {p!r} in {path!r}")
+            obj = getattr(obj, p)
+        key = parts[-1]
+        if not dataclasses.is_dataclass(obj) or key not in {f.name for f in dataclasses.fields(obj)}:
+            names = ", ".join(f.name for f in dataclasses.fields(obj)) if dataclasses.is_dataclass(obj) else ""
+            raise ValueError(f"unknown config key {path!r} (known here: {names})")
+        try:
+            setattr(obj, key, _coerce(value, getattr(obj, key)))
+        except ValueError as exc:
+            raise ValueError(f"bad value for {path!r}: {exc}") from None
+    return cfg
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    return dataclasses.asdict(cfg)
