@@ -35,8 +35,18 @@ $(TEST_STAMP): $(STAMP)
 	$(PIP) install -q -c constraints.txt -e '.[test]'
 	@touch $(TEST_STAMP)
 
+# Browser for the viewer tests (tests/test_viewer.py): Debian's chromium, installed when missing and we are root.
+# Never fails the build: without a browser those tests skip with the reason.
 test-sysdeps:
-	@true
+	@if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing chromium (browser tests of the viewer)"; \
+	    (DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null 2>&1 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      chromium >/dev/null 2>&1)) || \
+	      echo "warning: could not install chromium; the browser tests of the viewer will be skipped"; \
+	  else echo "note: chromium is not installed; the browser tests of the viewer will be skipped"; fi; \
+	fi
 
 demo: $(STAMP)
 	$(VENV)/bin/popesfm demo --out $(DEMO_OUT)

@@ -7,8 +7,10 @@ Errors the user can fix are reported as one line (``popesfm: error: ...``) with 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import click
+import numpy as np
 
 from . import __version__
 
@@ -44,6 +46,54 @@ def main() -> None:
     """
 
 
+def model_options(fn):
+    """Shared options that pick the model backends (``--matcher`` etc.) and override any config key."""
+    opts = [
+        click.option("--segmenter", default=None, help="segmenter backend (see `popesfm models`)"),
+        click.option("--matcher", default=None, help="matcher backend (see `popesfm models`)"),
+        click.option("--descriptor", default=None, help="global descriptor backend (see `popesfm models`)"),
+        click.option("--device", default=None, help="auto (default: cuda if available, else cpu), cpu, cuda"),
+        click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
+                     help="explicit weight file for a model, e.g. --weights mobilesam=/w/mobile_sam.pt"),
+        click.option("--allow-download", is_flag=True, help="download missing weights (needs network)"),
+        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
+                     help="override any config constant, e.g. --set mapper.num_neighbors=8"),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def build_model_config(model_cfg, segmenter=None, matcher=None, descriptor=None, device=None, weights=(),
+                       allow_download=False, **_ignored):
+    """Apply the shared model options to a :class:`popesfm.config.ModelConfig` (in place) and return it."""
+    from .models import weights as W
+
+    for name, val in (("segmenter", segmenter), ("matcher", matcher), ("descriptor", descriptor),
+                      ("device", device)):
+        if val:
+            setattr(model_cfg, name, val)
+    paths = {}
+    for item in weights:
+        if "=" not in item:
+            raise UserError(f"--weights expects NAME=PATH, got {item!r}")
+        k, v = item.split("=", 1)
+        paths[k] = v
+    model_cfg.weights.update(paths)
+    model_cfg.allow_download = bool(allow_download or model_cfg.allow_download)
+    W.set_explicit(model_cfg.weights)
+    return model_cfg
+
+
+def apply_cli_overrides(cfg, overrides):
+    from .config import apply_overrides
+
+    try:
+        return apply_overrides(cfg, list(overrides or ()))
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
 def run() -> None:  # pragma: no cover - console entry used by `python -m popesfm`
     try:
         main(standalone_mode=True)
@@ -55,3 +105,391 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
 # ---------------------------------------------------------------------------------------------------
 # Commands are registered below, one block each. Keep each block small: parse, call the library, print.
 # ---------------------------------------------------------------------------------------------------
+
+
+# --- reconstruct ------------------------------------------------------------------------------------
+@main.command("reconstruct")
+@click.argument("images", type=click.Path(path_type=str))
+@click.option("--prompt", "prompt", required=True, type=click.Path(path_type=str),
+              help="one image of the object (a tight crop is best)")
+@click.option("--out", "out", default="popesfm_out", show_default=True, type=click.Path(path_type=str),
+              help="output folder (sparse/0, report.json, masks/, points.ply)")
+@click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
+              help="intrinsics of the views (COLMAP pixel convention); default EXIF, else 1.2*max(w,h)")
+@click.option("--prompt-intrinsics", default=None, metavar="FX,FY,CX,CY",
+              help="intrinsics of the prompt image; default the views' focal and a centred principal point")
+@click.option("--camera-model", default=None, help="camera model of the views (default SIMPLE_RADIAL)")
+@click.option("--masks", default=None, type=click.Path(path_type=str),
+              help="folder of object masks named like the images (skips detection)")
+@click.option("--use-background", is_flag=True, help="also match the static background (not object-centric)")
+@click.option("--resume", is_flag=True, help="continue an interrupted run in --out")
+@click.option("--overwrite", is_flag=True, help="start again in an existing --out")
+@click.option("--viewer", is_flag=True, help="live browser viewer of the growing reconstruction")
+@click.option("--host", default="127.0.0.1", show_default=True, help="viewer host")
+@click.option("--port", default=8080, show_default=True, type=int, help="viewer port")
+@click.option("--export", "export_formats", default=None, metavar="FORMAT[,FORMAT]",
+              help="export when done (see `popesfm export --help`), written to OUT/export/FORMAT")
+@click.option("--quiet", is_flag=True, help="no progress bar")
+@model_options
+def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_model, masks, use_background,
+                    resume, overwrite, viewer, host, port, export_formats, quiet, overrides, **model_kw):
+    """Reconstruct the prompted object from a folder of unposed photos.
+
+    Writes OUT/sparse/0 (pycolmap model, prompt camera = world frame), OUT/report.json (per-view status
+    and reasons), OUT/masks/, OUT/points.ply. Interrupted runs continue with --resume.
+    """
+    from .models.weights import MissingWeightsError
+    from .progress import CompositeObserver, ProgressObserver
+    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+
+    if resume and overwrite:
+        raise UserError("--resume and --overwrite exclude each other")
+    cfg = ReconstructConfig()
+    build_model_config(cfg.models, **model_kw)
+    if camera_model:
+        cfg.mapper.camera_model = camera_model
+    if use_background:
+        cfg.mapper.use_background = True
+    apply_cli_overrides(cfg, overrides)
+    for name, val in (("--intrinsics", intrinsics), ("--prompt-intrinsics", prompt_intrinsics)):
+        if val:
+            from .io import parse_intrinsics
+
+            try:
+                parse_intrinsics(val)
+            except ValueError as exc:
+                raise UserError(f"{name}: {exc}") from None
+    live = None
+    if viewer:
+        from .viewer import LiveViewer
+
+        live = LiveViewer(host=host, port=port)
+    observer = CompositeObserver(ProgressObserver(enabled=not quiet), live)
+    try:
+        result = reconstruct(images, prompt, out, cfg, intrinsics=intrinsics, prompt_intrinsics=prompt_intrinsics,
+                             masks=masks, resume=resume, overwrite=overwrite, observer=observer)
+    except ReconstructError as exc:
+        raise UserError(str(exc), code=EXIT_FAILURE) from None
+    except MissingWeightsError as exc:
+        raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
+    except (FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+        raise UserError(str(exc)) from None
+    except OSError as exc:
+        import errno
+
+        if exc.errno == errno.ENOSPC:
+            raise UserError(f"disk full while writing {out}; the previous checkpoint is intact, free space and "
+                            f"run again with --resume", code=EXIT_FAILURE) from None
+        raise
+    _print_summary(result.report, out)
+    if export_formats:
+        from .export import export_output
+
+        from .export import ExportError
+
+        for fmt in [f.strip() for f in export_formats.split(",") if f.strip()]:
+            dest = Path(out) / "export" / fmt
+            try:
+                export_output(out, fmt, dest)
+            except ExportError as exc:
+                raise UserError(f"export {fmt}: {exc}") from None
+            click.echo(f"exported {fmt} -> {dest}")
+    if live is not None:
+        click.echo(f"viewer: {live.url} (Ctrl-C to quit)")
+        live.wait_forever()
+    if result.num_registered == 0:
+        sys.exit(EXIT_FAILURE)
+
+
+def _print_summary(report: dict, out) -> None:
+    t = report.get("totals", {})
+    click.echo(f"registered {t.get('registered', 0)}/{t.get('views', 0)} views + prompt, "
+               f"{t.get('points', 0)} points, mean track length {t.get('mean_track_length', 0):.2f}, "
+               f"mean reprojection error {t.get('mean_reprojection_error', 0):.2f} px, {t.get('seconds', 0):.1f} s")
+    failed = [v for v in report.get("views", []) if v.get("status") != "registered"]
+    for v in failed[:20]:
+        click.echo(f"  {v['name']}: {v.get('status')}: {v.get('reason', '')}")
+    if len(failed) > 20:
+        click.echo(f"  ... {len(failed) - 20} more in {Path(out) / 'report.json'}")
+    click.echo(f"output: {out}")
+
+
+# --- demo -------------------------------------------------------------------------------------------
+@main.command("demo")
+@click.option("--out", "out", default="demo_out", show_default=True, type=click.Path(path_type=str))
+@click.option("--views", default=12, show_default=True, type=int, help="views of the synthetic scene")
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--viewer", is_flag=True, help="watch it in the browser")
+@click.option("--port", default=8080, show_default=True, type=int)
+@model_options
+def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
+    """Run the whole pipeline on the embedded default: a synthetic cluttered scene with exact ground truth.
+
+    Generates OUT/scene (images, prompt.png, gt.json), reconstructs it into OUT/recon with the default
+    offline models (the detector finds the object; the cameras' intrinsics are known, as for a calibrated
+    camera), then prints the accuracy against the ground truth. Reruns reuse what is already computed.
+    """
+    import json
+
+    from .eval.reconstruction import evaluate_poses, poses_of
+    from .progress import CompositeObserver, ProgressObserver
+    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from .synthetic import SceneConfig, generate_scene, load_gt
+
+    root = Path(out)
+    scene = root / "scene"
+    if not (scene / "gt.json").is_file():
+        click.echo(f"generating a synthetic scene with {views} views in {scene}")
+        generate_scene(scene, SceneConfig(views=views, seed=seed))
+    gt = load_gt(scene)
+    K = np.asarray(gt["images"][0]["K"], float)
+    pK = np.asarray(gt["prompt"]["K"], float)
+    fmt = lambda K: f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"  # noqa: E731
+    cfg = ReconstructConfig()
+    build_model_config(cfg.models, **model_kw)
+    apply_cli_overrides(cfg, overrides)
+    recon = root / "recon"
+    live = None
+    resume = (recon / "report.json").is_file()
+    if resume and json.loads((recon / "report.json").read_text()).get("finished"):
+        click.echo(f"reusing the finished reconstruction in {recon} (delete it to run again)")
+        from .sfm.state import load_output
+
+        rec, report = load_output(recon)
+    else:
+        if viewer:
+            from .viewer import LiveViewer
+
+            live = LiveViewer(port=port)
+        try:
+            res = reconstruct(scene / "images", scene / "prompt.png", recon, cfg, intrinsics=fmt(K),
+                              prompt_intrinsics=fmt(pK), resume=resume,
+                              observer=CompositeObserver(ProgressObserver(), live))
+        except ReconstructError as exc:
+            raise UserError(str(exc), code=EXIT_FAILURE) from None
+        rec, report = res.reconstruction, res.report
+    _print_summary(report, recon)
+    gt_poses = {im["name"]: (np.asarray(im["cam_from_object"]["R"]), np.asarray(im["cam_from_object"]["t"]))
+                for im in gt["images"]}
+    ev = evaluate_poses(poses_of(rec), gt_poses)
+    click.echo("accuracy against the ground truth (gauge-free):")
+    click.echo(f"  registered {ev['registered']}/{ev['views']}, RRA@5 {ev['RRA@5']:.3f}, RRA@15 {ev['RRA@15']:.3f}, "
+               f"RTA@5 {ev['RTA@5']:.3f}, mAA@30 {ev['mAA@30']:.3f}")
+    if "rot_err_aligned_median" in ev:
+        click.echo(f"  rotation error after alignment: median {ev['rot_err_aligned_median']:.2f} deg, "
+                   f"max {ev['rot_err_aligned_max']:.2f} deg; ATE {100 * ev['ATE_rel']:.2f} % of the camera distance")
+    if live is not None:
+        live.wait_forever()
+
+
+# --- view -------------------------------------------------------------------------------------------
+@main.command("view")
+@click.argument("out", type=click.Path(path_type=str))
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="address to serve on (0.0.0.0: reachable from other machines)")
+@click.option("--port", default=8080, show_default=True, type=int,
+              help="port (the next free one when taken; 0: any free port)")
+@click.option("--poll", default=1.0, show_default=True, type=float,
+              help="seconds between re-reads of an unfinished output folder")
+def view_cmd(out, host, port, poll):
+    """Open a reconstruction output folder (finished or still running) in the browser.
+
+    Shows the point cloud, the registered cameras with thumbnails (prompt in orange) and the per-view status
+    list from report.json; click a view to fly there. An unfinished folder is re-read as it grows.
+    Serves until Ctrl-C.
+    """
+    from .sfm.state import OutputLayout
+    from .viewer import ViewerConfig, view_output
+
+    if not OutputLayout(Path(out)).report.is_file():
+        raise UserError(f"{out} is not a popesfm output folder (no report.json)")
+    if not 0 <= port <= 65535:
+        raise UserError(f"--port {port}: not a port number")
+    try:
+        viewer = view_output(out, host=host, port=port, config=ViewerConfig(poll_s=max(0.1, poll)), block=False,
+                             verbose=False)
+    except (FileNotFoundError, ValueError) as exc:
+        raise UserError(str(exc)) from None
+    except RuntimeError as exc:  # pycolmap could not parse the model
+        raise UserError(f"cannot read the model in {out}: {str(exc).splitlines()[0] if str(exc) else exc}") from None
+    except OSError as exc:
+        raise UserError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
+    click.echo(f"serving {out} at {viewer.url} (Ctrl-C to stop)")
+    viewer.wait_forever()
+
+
+# --- synth (popesfm/synthetic.py) -------------------------------------------------------------------
+@main.command("synth")
+@click.argument("out", type=click.Path(path_type=str))
+@click.option("--views", default=12, show_default=True, type=click.IntRange(1, 999), help="number of image views")
+@click.option("--seed", default=0, show_default=True, type=int, help="random seed (same seed: same files)")
+@click.option("--width", default=640, show_default=True, type=click.IntRange(64, 4096), help="image width (px)")
+@click.option("--height", default=480, show_default=True, type=click.IntRange(48, 4096), help="image height (px)")
+@click.option("--distractors", default=4, show_default=True, type=click.IntRange(0, 8),
+              help="clutter objects around the target")
+@click.option("--elevation", default="15,60", show_default=True, metavar="MIN,MAX",
+              help="camera elevation range above the ground, degrees")
+@click.option("--radius", default=4.0, show_default=True, type=click.FloatRange(min=1.5, max=50.0),
+              help="camera distance from the target (object units; the target is about 1 unit long)")
+@click.option("--overwrite", is_flag=True, help="write into an existing non-empty OUT (replaces the scene files)")
+def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, overwrite):
+    """Render a synthetic scene with exact ground truth into OUT.
+
+    One textured target box on a textured ground plane with distractor objects (partial occlusions),
+    seen by --views cameras on a hemisphere around it. Writes OUT/images/000.png..., OUT/prompt.png (a tight
+    crop of the target from an extra view), OUT/gt_masks/ (visible target masks) and OUT/gt.json (per view
+    K and cam_from_object pose in the target's frame, boxes, the target's 3-D box). See popesfm/synthetic.py.
+    """
+    import time
+
+    from .synthetic import SceneConfig, generate_scene
+
+    try:
+        lo, hi = (float(v) for v in elevation.split(","))
+    except ValueError:
+        raise UserError(f"--elevation {elevation!r}: expected MIN,MAX in degrees, e.g. 15,60") from None
+    if not 0 < lo <= hi < 90:
+        raise UserError(f"--elevation {elevation}: need 0 < MIN <= MAX < 90 (degrees)")
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"{out} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise UserError(f"{out} exists and is not empty (use --overwrite to replace the scene files)")
+    try:
+        cfg = SceneConfig(views=views, seed=seed, width=width, height=height, n_distractors=distractors,
+                          elevation_deg=(lo, hi), radius=radius)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    t0 = time.perf_counter()
+    try:
+        gt = generate_scene(path, cfg, overwrite=overwrite)
+    except RuntimeError as exc:  # no view satisfies the visibility constraints
+        raise UserError(str(exc)) from None
+    dt = time.perf_counter() - t0
+    vis = np.array([im["visible_fraction"] for im in gt["images"]])
+    size = gt["object"]["size"]
+    p = gt["prompt"]
+    click.echo(f"wrote {views} views ({width}x{height}) and prompt.png ({p['width']}x{p['height']}) to {out} "
+               f"in {dt:.1f} s")
+    click.echo(f"  target: box {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} object units, "
+               f"{len(gt['distractors'])} distractors")
+    click.echo(f"  visible fraction of the target: min {vis.min():.2f}, median {np.median(vis):.2f}; "
+               f"{int((vis < 0.98).sum())} views partially occluded")
+    click.echo(f"  ground truth: {path / 'gt.json'} (K, cam_from_object poses, boxes), masks in {path / 'gt_masks'}")
+
+
+# --- export -----------------------------------------------------------------------------------------
+@main.command("export")
+@click.argument("out", type=click.Path(path_type=str))
+@click.option("--format", "formats", required=True, metavar="FORMAT[,FORMAT]",
+              help="colmap-bin, colmap-text, nerfstudio, instant-ngp, ply, bop, onepose (several: one "
+                   "subfolder of --to each)")
+@click.option("--to", "to", required=True, type=click.Path(path_type=str), help="folder to write to")
+@click.option("--frame", type=click.Choice(["prompt", "canonical"]), default="prompt", show_default=True,
+              help="prompt: the prompt camera's frame; canonical: origin at the object's robust centre, "
+                   "PCA axes, unit = its diameter")
+@click.option("--object-size", type=float, default=None, metavar="METRES",
+              help="the object's diameter in metres: metric units (BOP in mm)")
+@click.option("--keep-coords", is_flag=True,
+              help="nerfstudio / instant-ngp: keep the frame's axes (no z-up turn, no recentring/rescaling)")
+@click.option("--voxel-size", type=float, default=None, help="ply: voxel downsampling, in the frame's units")
+@click.option("--copy-images/--link-images", "copy_images", default=True, show_default=True,
+              help="copy the images into --to or symlink them")
+@click.option("--include-prompt", is_flag=True,
+              help="also export the prompt crop as a view (COLMAP exports always contain it)")
+@click.option("--alpha-masks", is_flag=True, help="instant-ngp: RGBA images with the object mask as alpha")
+@click.option("--aabb-scale", type=int, default=None, help="instant-ngp: aabb_scale (default 32)")
+@click.option("--obj-id", type=int, default=None, help="bop: object id (default 1)")
+def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, copy_images, include_prompt,
+               alpha_masks, aabb_scale, obj_id):
+    """Export a reconstruction output folder OUT to the formats other tools read.
+
+    Conventions of every format (axes, units, file layout) are in docs/formats.md. Poses are the model's
+    cam_from_world moved into the chosen frame; the frame, units and scale are recorded in
+    export_info.json next to the exported files.
+    """
+    from .export import FORMAT_OPTIONS, ExportError, export_output, parse_formats
+
+    try:
+        fmts = parse_formats(formats)
+    except ExportError as exc:
+        raise UserError(str(exc)) from None
+    wanted = {"keep_coords": keep_coords or None, "voxel_size": voxel_size,
+              "link_images": (not copy_images) or None, "include_prompt": include_prompt or None,
+              "alpha_masks": alpha_masks or None, "aabb_scale": aabb_scale, "obj_id": obj_id}
+    opts = {}
+    for k, v in wanted.items():
+        if v is None:
+            continue
+        if not any(k in FORMAT_OPTIONS[f] for f in fmts):
+            flag = "--" + k.replace("_", "-")
+            raise UserError(f"{flag} does not apply to {', '.join(fmts)}")
+        opts[k] = v
+    try:
+        results = export_output(out, fmts, to, frame=frame, object_size=object_size, **opts)
+    except (ExportError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+        raise UserError(str(exc)) from None
+    for f, r in results.items():
+        extra = ", ".join(f"{k} {v}" for k, v in r.items() if k != "path")
+        click.echo(f"{f}: {r.get('path')}" + (f" ({extra})" if extra else ""))
+
+
+# --- models -----------------------------------------------------------------------------------------
+_MODEL_KINDS = (("segmenter", "segment"), ("matcher", "match"), ("descriptor", "describe"))
+
+
+def list_backends() -> tuple[list[dict], list[str]]:
+    """Rows of every backend module's ``available_backends()`` and notes for modules that are not there."""
+    import importlib
+
+    rows, notes = [], []
+    for kind, mod in _MODEL_KINDS:
+        try:
+            module = importlib.import_module(f"popesfm.models.{mod}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"popesfm.models.{mod}":
+                raise
+            notes.append(f"{kind}s: popesfm.models.{mod} is not installed")
+            continue
+        if not hasattr(module, "available_backends"):
+            notes.append(f"{kind}s: popesfm.models.{mod} lists no backends")
+            continue
+        rows.extend(module.available_backends())
+    return rows, notes
+
+
+@main.command("models")
+@click.option("--json", "as_json", is_flag=True, help="print the table as JSON")
+@click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
+              help="explicit weight file to take into account, e.g. --weights loftr=/w/loftr_outdoor.ckpt")
+def models_cmd(as_json, weights):
+    """List every model backend, whether its weights are available here, and from where."""
+    import json
+
+    from .config import ModelConfig
+
+    build_model_config(ModelConfig(), weights=weights)
+    rows, notes = list_backends()
+    if as_json:
+        click.echo(json.dumps({"backends": rows, "notes": notes}, indent=2))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    from rich import box
+
+    table = Table(title="popesfm model backends (* = default; --json for full paths)", box=box.SIMPLE_HEAD)
+    for col in ("kind", "name", "default", "weights", "from", "description"):
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        avail = ("yes" if r["available"] else "no") if r["weights"] else "none needed"
+        source = str(r["source"]).split(": ", 1)[0]  # the place, without the path or the how-to
+        table.add_row(r["kind"], r["name"], "*" if r["default"] else "", avail, source, str(r["description"]))
+    console = Console(width=max(120, Console().width))
+    console.print(table)
+    for n in notes:
+        console.print(f"note: {n}")
+    missing = [r["name"] for r in rows if not r["available"]]
+    if missing:
+        console.print("weights of " + ", ".join(missing) + " are not on this machine: pass --weights NAME=PATH, "
+                      "set POPESFM_WEIGHTS_DIR, or use --allow-download where there is network.")

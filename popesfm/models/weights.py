@@ -106,6 +106,12 @@ def set_explicit(paths: dict[str, str] | None) -> None:
         _explicit[k] = str(v)
 
 
+def update_explicit(paths: dict[str, str] | None) -> None:
+    """Add explicit weight paths to those already set (same keys as :func:`set_explicit`)."""
+    for k, v in (paths or {}).items():
+        _explicit[k] = str(v)
+
+
 def _torch_cache_dir() -> Path:
     torch_home = os.environ.get("TORCH_HOME")
     if torch_home:
@@ -160,6 +166,14 @@ def locate(key: str) -> tuple[str, Path] | None:
             raise MissingWeightsError(
                 f"{REGISTRY[key].model}: the weight file given explicitly does not exist: {path}")
     return None
+
+
+def locate_quiet(key: str) -> tuple[str, Path] | None:
+    """Like :func:`locate`, but a missing explicit file gives None instead of raising."""
+    try:
+        return locate(key)
+    except MissingWeightsError:
+        return None
 
 
 def how_to_provide(key: str) -> str:

@@ -1,0 +1,384 @@
+"""The open-world detector of POPE: find the prompted object in a target image.
+
+Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
+
+1. **Prompt**: the prompt image is resized so its longer side is ``prompt_size``; its object mask is the
+   user's, or MobileSAM's answer to a centre box prompt (the prompt is a tight crop of the object).
+2. **Proposals** (``mode="full"`` / ``"global-only"``): SAM masks of the target.  The paper runs SAM's
+   automatic grid (25-107 s per frame on 2 CPU cores with MobileSAM); here the grid is replaced by point
+   prompts where the object is likely to be (``proposals="guided"``): clusters of the prompt's matches
+   against the whole target frame, peaks of the similarity between the prompt's SAM features and the
+   target's, plus an optional coarse grid (``grid_points``).  ``proposals="grid"`` is the automatic grid.
+3. **Crops**: each proposal box enlarged by ``crop_enlarge`` (30 %), made square, resized to ``crop_size``
+   (512) with the crop's intrinsics (:func:`popesfm.crop.make_crop`).
+4. **Global retrieval**: cosine similarity of the prompt's global descriptor with each proposal's; the
+   ``top_k`` (3) best go on.
+5. **Hierarchical re-rank**: the prompt is matched against each of the top-K crops; criterion = fraction of
+   the matches whose confidence is at least ``sigma`` (the denominator is at least
+   ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.
+   ``mode="global-only"`` skips this step (top-1 of the retrieval, the paper's ablation row).
+
+``mode="whole-image"`` skips detection entirely: the prompt is matched against the whole target (the
+paper's "LoFTR" baseline row); the returned box is the extent of the matched target keypoints.
+
+Coordinates: boxes, masks and keypoints are in each image's own pixels (COLMAP convention).  The crops
+carry their intrinsics (``Crop.K``), so the matches of the chosen crop give the relative pose directly
+(a crop does not change the camera's pose).
+
+``sigma`` per matcher (:data:`SIGMA`): each backend's confidence has its own scale (see
+:mod:`popesfm.models.match`).  LoFTR's 0.9 is the paper's; the others were set on the synthetic scenes and
+LM-O (``pipelines/lmo.py --calibrate-sigma``) to the value whose re-rank picks the true object most
+often; see docs/benchmarks.md.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .crop import make_crop, mask_box
+from .types import Crop, Matches, Proposal
+
+__all__ = ["DetectConfig", "Detection", "Detector", "SIGMA", "DetectionError"]
+
+# Confidence threshold of the re-rank criterion per matcher (see the module docstring).
+SIGMA: dict[str, float] = {
+    "loftr": 0.9,  # the paper's value
+    "loftr-indoor": 0.9,
+    "lightglue-disk": 0.8,
+    "lightglue-aliked": 0.8,
+    "xfeat": 0.8,
+    "xfeat-star": 0.9,
+    "sift": 0.3,
+}
+MODES = ("full", "global-only", "whole-image")
+
+
+class DetectionError(ValueError):
+    """Inputs the detector cannot work with (the message is one line)."""
+
+
+@dataclass
+class DetectConfig:
+    """Constants of the detector (``--set detect.KEY=VALUE``)."""
+
+    mode: str = "full"  # "full" | "global-only" | "whole-image" (see the module docstring)
+    crop_enlarge: float = 1.3  # proposal box enlargement before cropping (paper: 30 %)
+    crop_size: int = 512  # crop side after resizing (paper: 512)
+    prompt_size: int = 512  # the prompt is resized so that its longer side is this
+    top_k: int = 3  # proposals re-ranked by matching (paper: 3)
+    sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
+    criterion_min_matches: int = 20  # denominator floor of the re-rank criterion
+    min_criterion: float = 0.0  # best criterion below this -> status "failed" (no proposal resembles the prompt)
+    # proposals
+    proposals: str = "guided"  # "guided" (matches + feature similarity + coarse grid) | "grid" (automatic)
+    guide_matches: bool = True  # point prompts at clusters of the prompt's whole-frame matches
+    guide_features: bool = True  # point prompts at peaks of SAM-feature similarity with the prompt
+    max_guided: int = 8  # at most this many point prompts from each guide
+    cluster_radius: float = 0.05  # match-cluster radius, as a fraction of the target's longer side
+    grid_points: int = 4  # coarse grid added to the guided prompts (n x n; 0 = none)
+    max_proposals: int = 30  # proposals kept for retrieval (best segmenter score first)
+    # prompt mask and matching
+    prompt_mask: str = "segment"  # "segment" (SAM, centre box prompt) | "full" (no mask)
+    mask_matching: bool = True  # restrict re-rank / pose matches to the (dilated) masks
+    mask_dilate: float = 0.04  # mask dilation, as a fraction of the crop side
+
+
+@dataclass
+class Detection:
+    """Result of :meth:`Detector.detect`.
+
+    ``box`` / ``mask`` are the chosen object in the target image (pixels, COLMAP convention); ``crop`` is
+    the target crop around it (with its K) and ``prompt_crop`` the resized prompt (with its K when the
+    prompt's K was given); ``matches`` are prompt-crop <-> target-crop matches of the winner (each in its
+    crop's pixels).  ``proposals`` holds, per proposal, ``box``, ``score`` (segmenter), ``global`` (cosine)
+    and ``criterion`` (None when not re-ranked); ``chosen`` indexes it (-1: none).  ``status`` is "ok" or
+    "failed" with a ``reason``; ``seconds`` per stage.
+    """
+
+    status: str
+    reason: str = ""
+    box: np.ndarray | None = None
+    mask: np.ndarray | None = None
+    crop: Crop | None = None
+    prompt_crop: Crop | None = None
+    matches: Matches | None = None
+    proposals: list[dict[str, Any]] = field(default_factory=list)
+    chosen: int = -1
+    score: float = 0.0
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    if px <= 0:
+        return mask
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    return cv2.dilate(mask.astype(np.uint8), k) > 0
+
+
+def _clusters(pts: np.ndarray, weights: np.ndarray, radius: float, max_n: int) -> np.ndarray:
+    """Greedy density clusters: repeatedly take the point with the largest weighted neighbour count
+    within ``radius``; return up to ``max_n`` such points (members of the densest clusters first)."""
+    if len(pts) == 0:
+        return np.zeros((0, 2))
+    d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+    near = d2 <= radius ** 2
+    alive = np.ones(len(pts), bool)
+    out = []
+    while alive.any() and len(out) < max_n:
+        dens = (near[:, alive] * weights[alive][None]).sum(1)
+        dens[~alive] = -1
+        i = int(np.argmax(dens))
+        if dens[i] <= 0:
+            break
+        members = near[i] & alive
+        # the member closest to the weighted mean (a point on the object, not between parts)
+        c = (pts[members] * weights[members, None]).sum(0) / max(weights[members].sum(), 1e-9)
+        j = np.flatnonzero(members)[np.argmin(((pts[members] - c) ** 2).sum(1))]
+        out.append(pts[j])
+        alive &= ~(d2[i] <= (2 * radius) ** 2)
+    return np.asarray(out).reshape(-1, 2)
+
+
+def _peaks(heat: np.ndarray, max_n: int, min_dist: int = 2) -> list[tuple[int, int, float]]:
+    """Local maxima (row, col, value) of a 2-D map, best first, at least ``min_dist`` cells apart."""
+    h = heat.copy()
+    out = []
+    for _ in range(max_n):
+        i = int(np.argmax(h))
+        r, c = divmod(i, h.shape[1])
+        v = float(h[r, c])
+        if not np.isfinite(v) or v <= -1e8:
+            break
+        out.append((r, c, v))
+        h[max(0, r - min_dist):r + min_dist + 1, max(0, c - min_dist):c + min_dist + 1] = -1e9
+    return out
+
+
+class Detector:
+    """POPE's open-world detector, holding the models (loaded once, reused for every call).
+
+    ``models`` is a :class:`popesfm.pose.Models` (segmenter, descriptor, matcher) or anything with those
+    three attributes; ``matcher_name`` picks ``sigma`` when ``config.sigma`` is None.
+    """
+
+    def __init__(self, models: Any, config: DetectConfig | None = None):
+        self.models = models
+        self.config = config or DetectConfig()
+        if self.config.mode not in MODES:
+            raise ValueError(f"unknown detect mode {self.config.mode!r}; choose one of {', '.join(MODES)}")
+        if self.config.proposals not in ("guided", "grid"):
+            raise ValueError(f"unknown proposals {self.config.proposals!r}; choose guided or grid")
+
+    @property
+    def sigma(self) -> float:
+        if self.config.sigma is not None:
+            return float(self.config.sigma)
+        name = getattr(self.models.matcher, "name", "")
+        return SIGMA.get(name, 0.8)
+
+    # ------------------------------------------------------------------------------------------ prompt
+    def prepare_prompt(self, prompt_image: np.ndarray, K_prompt: np.ndarray | None,
+                       prompt_mask: np.ndarray | None = None) -> Crop:
+        """The prompt resized to ``prompt_size`` (longer side) with its K and object mask."""
+        cfg = self.config
+        h, w = prompt_image.shape[:2]
+        if prompt_mask is not None and np.asarray(prompt_mask).shape != (h, w):
+            raise DetectionError(f"prompt mask has shape {np.asarray(prompt_mask).shape}, prompt image {(h, w)}")
+        pc = make_crop(prompt_image, np.array([0.0, 0.0, w, h]), K=K_prompt, size=cfg.prompt_size,
+                       mask=None if prompt_mask is None else np.asarray(prompt_mask, bool), square=False)
+        if pc.mask is None:
+            if cfg.prompt_mask == "segment":
+                ph, pw = pc.image.shape[:2]
+                inset = 0.03
+                box = np.array([pw * inset, ph * inset, pw * (1 - inset), ph * (1 - inset)])
+                prop = self.models.segmenter.segment(pc.image, points=np.array([[pw / 2, ph / 2]]), box=box)
+                frac = prop.mask.mean()
+                pc.mask = prop.mask if 0.02 <= frac <= 0.97 else np.ones((ph, pw), bool)
+            elif cfg.prompt_mask == "full":
+                pc.mask = np.ones(pc.image.shape[:2], bool)
+            else:
+                raise ValueError(f"unknown prompt_mask {cfg.prompt_mask!r} (segment | full)")
+        return pc
+
+    def prompt_embedding(self, pc: Crop) -> np.ndarray:
+        return np.asarray(self.models.descriptor.embed([pc.image], masks=[pc.mask]), np.float32)[0]
+
+    # ------------------------------------------------------------------------------------------ steps
+    def _match(self, pc: Crop, image: np.ndarray, mask: np.ndarray | None) -> Matches:
+        cfg = self.config
+        m0 = m1 = None
+        if cfg.mask_matching:
+            d0 = int(round(cfg.mask_dilate * max(pc.image.shape[:2])))
+            m0 = _dilate(pc.mask, d0) if pc.mask is not None else None
+            if mask is not None:
+                m1 = _dilate(mask, int(round(cfg.mask_dilate * max(image.shape[:2]))))
+        return self.models.matcher.match(pc.image, image, m0, m1)
+
+    def _guide_points(self, pc: Crop, target: np.ndarray, seconds: dict[str, float]) -> np.ndarray:
+        cfg = self.config
+        h, w = target.shape[:2]
+        pts = []
+        if cfg.guide_matches:
+            t0 = time.perf_counter()
+            m = self._match(pc, target, None)
+            seconds["guide_match"] = time.perf_counter() - t0
+            if len(m):
+                pts.append(_clusters(m.kpts1, m.confidence, cfg.cluster_radius * max(h, w), cfg.max_guided))
+        if cfg.guide_features:
+            t0 = time.perf_counter()
+            pts.append(self._feature_peaks(pc, target, cfg.max_guided))
+            seconds["guide_features"] = time.perf_counter() - t0
+        if cfg.grid_points > 0:
+            g = (np.arange(cfg.grid_points) + 0.5) / cfg.grid_points
+            xs, ys = np.meshgrid(g * w, g * h)
+            pts.append(np.stack([xs.ravel(), ys.ravel()], 1))
+        return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+    def _feature_peaks(self, pc: Crop, target: np.ndarray, max_n: int) -> np.ndarray:
+        """Peaks of the similarity between the prompt's SAM features (inside its mask) and the target's."""
+        seg = self.models.segmenter
+        fp = seg.image_features(pc.image)  # (C, hp, wp)
+        sp = seg.feature_stride(pc.image.shape)
+        hp, wp = fp.shape[1:]
+        cm = cv2.resize(pc.mask.astype(np.uint8), (wp, hp), interpolation=cv2.INTER_AREA) > 0 \
+            if pc.mask is not None else np.ones((hp, wp), bool)
+        if not cm.any():
+            cm[:] = True
+        del sp
+        P = fp[:, cm].T
+        P /= np.linalg.norm(P, axis=1, keepdims=True) + 1e-8
+        ft = seg.image_features(target)
+        st = seg.feature_stride(target.shape)
+        C, ht, wt = ft.shape
+        T = ft.reshape(C, -1).T
+        T = T / (np.linalg.norm(T, axis=1, keepdims=True) + 1e-8)
+        sim = T @ P.T  # (cells, prompt cells)
+        k = min(5, sim.shape[1])
+        score = np.sort(sim, axis=1)[:, -k:].mean(1).reshape(ht, wt)
+        score = cv2.blur(score.astype(np.float32), (3, 3))
+        peaks = _peaks(score, max_n)
+        return np.array([[(c + 0.5) * st, (r + 0.5) * st] for r, c, _ in peaks]).reshape(-1, 2)
+
+    def _proposals(self, pc: Crop, target: np.ndarray, seconds: dict[str, float]) -> list[Proposal]:
+        cfg = self.config
+        seg = self.models.segmenter
+        t0 = time.perf_counter()
+        seg.set_image(target)
+        seconds["encode"] = time.perf_counter() - t0
+        if cfg.proposals == "grid":
+            t0 = time.perf_counter()
+            props = seg.propose(target)
+        else:
+            pts = self._guide_points(pc, target, seconds)
+            t0 = time.perf_counter()
+            props = seg.propose(target, points=pts) if len(pts) else []
+        seconds["propose"] = time.perf_counter() - t0
+        props = sorted(props, key=lambda p: -p.score)[: cfg.max_proposals]
+        return props
+
+    # ------------------------------------------------------------------------------------------ main
+    def detect(self, prompt_image: np.ndarray, prompt_mask: np.ndarray | None, target_image: np.ndarray,
+               K_prompt: np.ndarray | None = None, K_target: np.ndarray | None = None,
+               prompt: Crop | None = None) -> Detection:
+        """Find the prompted object in ``target_image``.
+
+        ``prompt_image`` (H, W, 3) uint8 RGB: a tight view of the object; ``prompt_mask``: its (H, W) bool
+        object mask or None (then segmented, see ``DetectConfig.prompt_mask``).  ``K_prompt`` /
+        ``K_target``: 3x3 intrinsics (COLMAP convention), carried to the crops (may be None).  ``prompt``:
+        an already prepared prompt (:meth:`prepare_prompt`), reused across targets.
+        """
+        cfg = self.config
+        seconds: dict[str, float] = {}
+        t_all = time.perf_counter()
+        if prompt is None:
+            t0 = time.perf_counter()
+            prompt = self.prepare_prompt(prompt_image, K_prompt, prompt_mask)
+            seconds["prompt"] = time.perf_counter() - t0
+        H, W = target_image.shape[:2]
+
+        if cfg.mode == "whole-image":
+            t0 = time.perf_counter()
+            m = self._match(prompt, target_image, None)
+            seconds["match"] = time.perf_counter() - t0
+            full_crop = make_crop(target_image, np.array([0.0, 0.0, W, H]), K=K_target, size=None, square=False)
+            box = None
+            if len(m) >= 4:
+                lo = np.percentile(m.kpts1, 5, axis=0)
+                hi = np.percentile(m.kpts1, 95, axis=0)
+                box = np.array([lo[0], lo[1], hi[0], hi[1]])
+            seconds["total"] = time.perf_counter() - t_all
+            return Detection("ok" if len(m) else "failed", "" if len(m) else "no matches between prompt and target",
+                             box=box, crop=full_crop, prompt_crop=prompt, matches=m, seconds=seconds,
+                             score=float(len(m)))
+
+        props = self._proposals(prompt, target_image, seconds)
+        if not props:
+            seconds["total"] = time.perf_counter() - t_all
+            return Detection("failed", "no object proposals in the target image", prompt_crop=prompt,
+                             seconds=seconds)
+
+        t0 = time.perf_counter()
+        crops = [make_crop(target_image, p.box, K=K_target, size=cfg.crop_size, mask=p.mask,
+                           enlarge=cfg.crop_enlarge, square=True) for p in props]
+        seconds["crop"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        q = self.prompt_embedding(prompt)
+        emb = np.asarray(self.models.descriptor.embed([c.image for c in crops], masks=[c.mask for c in crops]),
+                         np.float32)
+        glob = emb @ q
+        seconds["retrieve"] = time.perf_counter() - t0
+        rows = [{"box": [float(v) for v in p.box], "score": float(p.score), "global": float(g), "criterion": None,
+                 "num_matches": None} for p, g in zip(props, glob)]
+        order = np.argsort(-glob)
+
+        t0 = time.perf_counter()
+        sig = self.sigma
+        if cfg.mode == "global-only":
+            best = int(order[0])
+            best_m = self._match(prompt, crops[best].image, crops[best].mask)
+            rows[best]["num_matches"] = len(best_m)
+            best_crit = float(glob[best])
+        else:
+            best, best_crit, best_m = -1, -1.0, None
+            for i in order[: max(1, cfg.top_k)]:
+                i = int(i)
+                m = self._match(prompt, crops[i].image, crops[i].mask)
+                crit = float((m.confidence >= sig).sum()) / max(len(m), cfg.criterion_min_matches)
+                rows[i]["criterion"] = crit
+                rows[i]["num_matches"] = len(m)
+                if crit > best_crit:
+                    best, best_crit, best_m = i, crit, m
+        seconds["rerank"] = time.perf_counter() - t0
+        seconds["total"] = time.perf_counter() - t_all
+        det = Detection("ok", "", box=props[best].box.copy(), mask=props[best].mask, crop=crops[best],
+                        prompt_crop=prompt, matches=best_m, proposals=rows, chosen=best, score=best_crit,
+                        seconds=seconds)
+        if cfg.mode == "full" and best_crit < cfg.min_criterion:
+            det.status = "failed"
+            det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "
+                          f"< {cfg.min_criterion:g}")
+        return det
+
+
+def proposals_box_recall(proposals: list[Proposal], box: np.ndarray, iou: float = 0.5) -> bool:
+    """True when some proposal's box overlaps ``box`` with IoU above ``iou`` (benchmark helper)."""
+    for p in proposals:
+        b = p.box
+        x0, y0 = max(b[0], box[0]), max(b[1], box[1])
+        x1, y1 = min(b[2], box[2]), min(b[3], box[3])
+        inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
+        u = (b[2] - b[0]) * (b[3] - b[1]) + (box[2] - box[0]) * (box[3] - box[1]) - inter
+        if u > 0 and inter / u > iou:
+            return True
+    return False
+
+
+_ = mask_box  # re-exported helper used by callers building boxes from masks

@@ -1,0 +1,1 @@
+"""Multi-view geometry: two-view relative pose, absolute pose (PnP), GTSAM bundle adjustment."""

@@ -1,0 +1,566 @@
+"""Two-view relative pose from correspondences with known intrinsics, with degeneracy handling.
+
+Pose convention (everywhere in this module)
+-------------------------------------------
+``(R, t)`` maps camera-0 coordinates to camera-1 coordinates: ``X_1 = R @ X_0 + t`` (OpenCV camera axes:
+x right, y down, z forward).  In pycolmap terms this is ``cam1_from_cam0``.  Keypoints and ``K`` follow
+the COLMAP pixel convention (top-left image corner at (0, 0), centre of the top-left pixel at (0.5, 0.5)).
+``t`` has unit norm (the scale of a two-view reconstruction is unobservable), except for the
+``"rotation"`` model (no observable baseline) where ``t`` is the zero vector; :func:`scale_from_box` turns
+a unit ``t`` into a metric one when the object's size is known.
+
+Models (chosen like COLMAP's two-view geometry, see :func:`relative_pose`)
+------------------------------------------------------------------------
+* ``"essential"``: 5-point essential matrix in LO-RANSAC (pycolmap, tangent Sampson error) or MAGSAC++
+  (OpenCV), cheirality check, non-linear refinement on the inliers.
+* ``"rotation"``: a rotation-only model (``x_1 ~ K_1 R K_0^-1 x_0``, 2-point RANSAC + Kabsch) for pairs
+  whose parallax is too small for the essential matrix (nearly pure rotation).
+* ``"homography"``: a plane-induced homography decomposed into (R, t) with the cheirality check, used when
+  a homography explains nearly all essential-matrix inliers and its pose has at least as much support.
+
+A pair whose evidence is weak is returned with ``status="failed"`` and a reason (too few matches or
+inliers, too low an inlier ratio, an ill-conditioned rotation) instead of a wrong pose.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "TwoViewConfig",
+    "TwoViewResult",
+    "relative_pose",
+    "triangulate",
+    "scale_from_box",
+    "sampson_error",
+    "rotation_angle_deg",
+]
+
+
+@dataclass
+class TwoViewConfig:
+    """Constants of :func:`relative_pose` (all overridable with ``--set twoview.KEY=VALUE``)."""
+
+    estimator: str = "pycolmap"  # essential-matrix estimator: "pycolmap" (LO-RANSAC) | "magsac" | "ransac" (OpenCV)
+    max_error_px: float = 2.0  # inlier threshold (pixels; Sampson / reprojection error)
+    confidence: float = 0.9999
+    max_iters: int = 10000
+    min_iters: int = 200
+    refine: bool = True  # non-linear refinement of the essential pose on its inliers
+    seed: int = 0  # RANSAC seed (fixed: repeatable results)
+    # Degeneracy handling.
+    detect_degenerate: bool = True  # fit rotation-only and homography models and choose like COLMAP
+    min_tri_angle_deg: float = 1.0  # median triangulation angle below this -> rotation-only model
+    max_rot_inlier_ratio: float = 0.9  # rotation inliers >= this * essential inliers -> rotation-only model
+    max_h_inlier_ratio: float = 0.8  # homography inliers > this * essential inliers -> try the planar pose
+    # Calibrated failure (a pose is only claimed when the evidence supports it).
+    min_matches: int = 15
+    min_inliers: int = 15
+    min_inlier_ratio: float = 0.0
+    max_rot_sigma_deg: float = 180.0  # fail when the rotation's 1-sigma uncertainty (Gauss-Newton) exceeds this
+
+
+@dataclass
+class TwoViewResult:
+    """Output of :func:`relative_pose`: ``X_1 = R @ X_0 + t`` (camera 0 -> camera 1, OpenCV axes).
+
+    ``status`` is ``"ok"`` or ``"failed"`` (then ``reason`` says why; R and t may still hold the best
+    estimate, for diagnostics, or be None when none could be computed).  ``t`` is unit-norm, zero for the
+    ``"rotation"`` model.  ``inlier_mask`` is (N,) bool over the input correspondences.
+    """
+
+    status: str
+    reason: str = ""
+    R: np.ndarray | None = None
+    t: np.ndarray | None = None
+    inlier_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    num_matches: int = 0
+    num_inliers: int = 0
+    model: str = ""  # "essential" | "rotation" | "homography" | "" (nothing estimated)
+    tri_angle_deg: float = 0.0  # median triangulation angle of the essential inliers
+    rot_sigma_deg: float = float("inf")  # 1-sigma rotation uncertainty (largest axis) from the Gauss-Newton covariance
+    support: dict[str, int] = field(default_factory=dict)  # inliers of each model tried
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def inlier_ratio(self) -> float:
+        return self.num_inliers / max(self.num_matches, 1)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "status": self.status, "reason": self.reason, "model": self.model,
+            "R": None if self.R is None else np.asarray(self.R).tolist(),
+            "t": None if self.t is None else np.asarray(self.t).tolist(),
+            "num_matches": self.num_matches, "num_inliers": self.num_inliers,
+            "tri_angle_deg": round(float(self.tri_angle_deg), 3),
+            "rot_sigma_deg": None if not np.isfinite(self.rot_sigma_deg) else round(float(self.rot_sigma_deg), 3),
+            "support": dict(self.support), "seconds": round(self.seconds, 4),
+        }
+
+
+# ---------------------------------------------------------------------------------------------------
+# small helpers
+# ---------------------------------------------------------------------------------------------------
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle (degrees) of a rotation matrix."""
+    c = (np.trace(np.asarray(R, dtype=np.float64)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixel (COLMAP convention) -> normalised image coordinates (N, 2)."""
+    Kinv = np.linalg.inv(K)
+    h = np.c_[pts, np.ones(len(pts))] @ Kinv.T
+    return h[:, :2] / h[:, 2:3]
+
+
+def _bearings(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
+    n = np.c_[_normalise(pts, K), np.ones(len(pts))]
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _mean_focal(K0: np.ndarray, K1: np.ndarray) -> float:
+    return float(np.sqrt(abs(K0[0, 0] * K0[1, 1] * K1[0, 0] * K1[1, 1])) ** 0.5)
+
+
+def _camera(K: np.ndarray, size: tuple[int, int] | None):
+    import pycolmap
+
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    if size is None:
+        size = (max(int(round(2 * abs(cx))), 1), max(int(round(2 * abs(cy))), 1))
+    return pycolmap.Camera(model="PINHOLE", width=int(size[0]), height=int(size[1]), params=[fx, fy, cx, cy])
+
+
+def sampson_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                  R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Sampson distance (pixels, scaled by the mean focal length) of each correspondence to the epipolar
+    geometry of ``X_1 = R X_0 + t``; for ``t = 0`` the one-sided reprojection error of the rotation model."""
+    kpts0 = np.asarray(kpts0, np.float64)
+    kpts1 = np.asarray(kpts1, np.float64)
+    if np.linalg.norm(t) < 1e-12:
+        return _rotation_error(R, kpts0, kpts1, K0, K1)
+    x0 = np.c_[_normalise(kpts0, K0), np.ones(len(kpts0))]
+    x1 = np.c_[_normalise(kpts1, K1), np.ones(len(kpts1))]
+    E = _skew(np.asarray(t, np.float64) / np.linalg.norm(t)) @ R
+    return _sampson(E, x0, x1) * _mean_focal(K0, K1)
+
+
+def _sampson(E: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    Ex0 = x0 @ E.T
+    Etx1 = x1 @ E
+    num = np.sum(x1 * Ex0, axis=1)
+    den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-30))
+
+
+def _rotation_error(R: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
+    """Reprojection error (pixels in image 1) of the rotation-only model ``x_1 ~ K_1 R K_0^-1 x_0``."""
+    b0 = _bearings(kpts0, K0)
+    p = (b0 @ R.T) @ K1.T
+    z = p[:, 2]
+    err = np.full(len(kpts0), np.inf)
+    ok = z > 1e-9
+    err[ok] = np.linalg.norm(p[ok, :2] / z[ok, None] - kpts1[ok], axis=1)
+    return err
+
+
+def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linear (DLT) triangulation for the pose ``X_1 = R X_0 + t``.
+
+    Returns ``(X0, tri_angle_deg, valid)``: points in camera-0 coordinates (N, 3), the triangulation angle
+    of each point (degrees, between the rays from the two camera centres) and whether the point lies in
+    front of both cameras.
+    """
+    kpts0 = np.asarray(kpts0, np.float64)
+    kpts1 = np.asarray(kpts1, np.float64)
+    n = len(kpts0)
+    if n == 0:
+        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
+    P0 = np.c_[np.eye(3), np.zeros(3)]
+    P1 = np.c_[R, np.asarray(t, np.float64).reshape(3)]
+    x0 = _normalise(kpts0, K0)
+    x1 = _normalise(kpts1, K1)
+    A = np.stack([
+        x0[:, 0:1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
+        x1[:, 0:1] * P1[2] - P1[0], x1[:, 1:2] * P1[2] - P1[1],
+    ], axis=1)  # (N, 4, 4)
+    _, _, Vt = np.linalg.svd(A)
+    Xh = Vt[:, -1, :]
+    w = Xh[:, 3]
+    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    X0 = Xh[:, :3] / w[:, None]
+    X1 = X0 @ R.T + np.asarray(t, np.float64).reshape(3)
+    valid = (X0[:, 2] > 0) & (X1[:, 2] > 0) & (np.abs(Xh[:, 3]) > 1e-12)
+    C1 = -R.T @ np.asarray(t, np.float64).reshape(3)
+    r0 = X0
+    r1 = X0 - C1
+    cosang = np.sum(r0 * r1, axis=1) / np.maximum(np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1), 1e-30)
+    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+    return X0, ang, valid
+
+
+# ---------------------------------------------------------------------------------------------------
+# models
+# ---------------------------------------------------------------------------------------------------
+
+def _ransac_options(cfg: TwoViewConfig, max_error: float):
+    import pycolmap
+
+    return pycolmap.RANSACOptions(
+        max_error=float(max_error), confidence=float(cfg.confidence), min_inlier_ratio=0.01,
+        min_num_trials=int(cfg.min_iters), max_num_trials=int(cfg.max_iters), random_seed=int(cfg.seed))
+
+
+def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(R, t_unit, inlier_mask) of the essential-matrix model, or None."""
+    import pycolmap
+
+    cam0, cam1 = _camera(K0, sizes[0]), _camera(K1, sizes[1])
+    if cfg.estimator == "pycolmap":
+        res = pycolmap.estimate_relative_pose(cam0, kpts0, cam1, kpts1, _ransac_options(cfg, cfg.max_error_px))
+        if res is None:
+            return None
+        pose = res["cam2_from_cam1"]
+        mask = np.asarray(res["inlier_mask"], bool).reshape(-1)
+    elif cfg.estimator in ("magsac", "ransac"):
+        import cv2
+
+        f = _mean_focal(K0, K1)
+        n0 = _normalise(kpts0, K0)
+        n1 = _normalise(kpts1, K1)
+        method = cv2.USAC_MAGSAC if cfg.estimator == "magsac" else cv2.RANSAC
+        cv2.setRNGSeed(int(cfg.seed))
+        E, m = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=float(cfg.confidence),
+                                    threshold=float(cfg.max_error_px) / f, maxIters=int(cfg.max_iters))
+        if E is None or m is None:
+            return None
+        E = E[:3]
+        m = m.reshape(-1).astype(bool)
+        _, Rc, tc, m2 = cv2.recoverPose(E, n0, n1, np.eye(3), mask=m.astype(np.uint8).copy())
+        mask = m & (m2.reshape(-1) > 0)
+        if mask.sum() < 5:
+            return None
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rc), tc.reshape(3))
+    else:
+        raise ValueError(f"unknown two-view estimator {cfg.estimator!r} (pycolmap | magsac | ransac)")
+    if cfg.refine and mask.sum() >= 6:
+        try:
+            ref = pycolmap.refine_relative_pose(pose, cam0, kpts0, cam1, kpts1, mask)
+        except Exception:  # pragma: no cover - refinement is best effort
+            ref = None
+        if ref is not None:
+            pose = ref["cam2_from_cam1"]
+    R = np.asarray(pose.rotation.matrix(), np.float64)
+    t = np.asarray(pose.translation, np.float64).reshape(3)
+    nt = np.linalg.norm(t)
+    if nt < 1e-12:
+        return None
+    t = t / nt
+    # Re-score after refinement: inliers by Sampson error and cheirality (points in front of both cameras).
+    err = sampson_error(kpts0, kpts1, K0, K1, R, t)
+    _, _, front = triangulate(kpts0, kpts1, K0, K1, R, t)
+    mask = (err <= cfg.max_error_px) & front
+    return R, t, mask
+
+
+def _kabsch_batch(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """Rotations R (M, 3, 3) minimising sum ||R b0 - b1||^2 for batches b0, b1 (M, k, 3)."""
+    M = np.einsum("mki,mkj->mij", b1, b0)
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    D = np.tile(np.eye(3), (len(M), 1, 1))
+    D[:, 2, 2] = d
+    return U @ D @ Vt
+
+
+def _rotation_model(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rotation-only model ``x_1 ~ K_1 R K_0^-1 x_0``: 2-point RANSAC + Kabsch, local optimisation."""
+    n = len(kpts0)
+    if n < 2:
+        return None
+    rng = np.random.default_rng(cfg.seed)
+    b0 = _bearings(kpts0, K0)
+    b1 = _bearings(kpts1, K1)
+    num = int(min(max(cfg.min_iters, 200), 2000))
+    i = rng.integers(0, n, size=(num, 2))
+    i = i[i[:, 0] != i[:, 1]]
+    if len(i) == 0:
+        return None
+    Rs = _kabsch_batch(b0[i], b1[i])
+    # score all hypotheses (reprojection into image 1)
+    best, best_n = None, -1
+    for chunk in np.array_split(np.arange(len(Rs)), max(1, len(Rs) // 256)):
+        p = np.einsum("mij,nj->mni", Rs[chunk], b0) @ K1.T
+        z = p[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(p[..., :2] / z[..., None] - kpts1[None], axis=2)
+        err[z <= 1e-9] = np.inf
+        cnt = (err <= cfg.max_error_px).sum(axis=1)
+        j = int(np.argmax(cnt))
+        if cnt[j] > best_n:
+            best_n, best = int(cnt[j]), Rs[chunk][j]
+    if best is None:
+        return None
+    R = best
+    mask = _rotation_error(R, kpts0, kpts1, K0, K1) <= cfg.max_error_px
+    for _ in range(5):  # local optimisation: refit on the inliers until the set is stable
+        if mask.sum() < 2:
+            break
+        R = _kabsch_batch(b0[mask][None], b1[mask][None])[0]
+        new = _rotation_error(R, kpts0, kpts1, K0, K1) <= cfg.max_error_px
+        if np.array_equal(new, mask):
+            break
+        mask = new
+    return R, mask
+
+
+def _homography_pose(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
+    """(R, t_unit, Sampson-inlier mask of that pose, homography inliers) from a plane-induced homography."""
+    import pycolmap
+
+    res = pycolmap.estimate_homography_matrix(kpts0, kpts1, _ransac_options(cfg, cfg.max_error_px))
+    if res is None:
+        return None
+    hmask = np.asarray(res["inlier_mask"], bool).reshape(-1)
+    nH = int(hmask.sum())
+    if nH < 4:
+        return None
+    try:
+        dec = pycolmap.pose_from_homography_matrix(
+            np.asarray(res["H"], np.float64), K0, K1, _bearings(kpts0[hmask], K0), _bearings(kpts1[hmask], K1))
+    except Exception:  # pragma: no cover
+        return None
+    pose = dec.get("cam2_from_cam1") if isinstance(dec, dict) else None
+    if pose is None:
+        return None
+    R = np.asarray(pose.rotation.matrix(), np.float64)
+    t = np.asarray(pose.translation, np.float64).reshape(3)
+    if np.linalg.norm(t) < 1e-9:
+        return R, np.zeros(3), hmask, nH
+    t = t / np.linalg.norm(t)
+    err = sampson_error(kpts0, kpts1, K0, K1, R, t)
+    _, _, front = triangulate(kpts0, kpts1, K0, K1, R, t)
+    return R, t, (err <= cfg.max_error_px) & front, nH
+
+
+def _exp_so3(w: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, max_error_px: float) -> float:
+    """Largest 1-sigma rotation uncertainty (degrees) of the pose on its inliers (Gauss-Newton covariance).
+
+    The residuals are the Sampson distances (the rotation model's reprojection errors when ``t = 0``); the
+    noise level is their RMS, at least 0.5 px.  Narrow-field object views are nearly affine, where the
+    out-of-plane rotation trades off against the translation (bas-relief ambiguity): this number exposes it.
+    """
+    idx = np.flatnonzero(mask)
+    if len(idx) < 6:
+        return float("inf")
+    p0, p1 = kpts0[idx], kpts1[idx]
+    rotation_only = np.linalg.norm(t) < 1e-12
+    if not rotation_only:
+        # tangent basis of the unit translation
+        a = np.array([1.0, 0, 0]) if abs(t[0]) < 0.9 else np.array([0, 1.0, 0])
+        u = np.cross(t, a)
+        u /= np.linalg.norm(u)
+        v = np.cross(t, u)
+
+    def resid(params: np.ndarray) -> np.ndarray:
+        Rp = _exp_so3(params[:3]) @ R
+        if rotation_only:
+            b0 = _bearings(p0, K0)
+            p = (b0 @ Rp.T) @ K1.T
+            return (p[:, :2] / p[:, 2:3] - p1).ravel()
+        tp = t + params[3] * u + params[4] * v
+        tp = tp / np.linalg.norm(tp)
+        x0 = np.c_[_normalise(p0, K0), np.ones(len(p0))]
+        x1 = np.c_[_normalise(p1, K1), np.ones(len(p1))]
+        E = _skew(tp) @ Rp
+        Ex0 = x0 @ E.T
+        Etx1 = x1 @ E
+        num = np.sum(x1 * Ex0, axis=1)
+        den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+        return num / np.sqrt(np.maximum(den, 1e-30)) * _mean_focal(K0, K1)
+
+    k = 3 if rotation_only else 5
+    r0 = resid(np.zeros(k))
+    eps = 1e-6
+    J = np.empty((len(r0), k))
+    for j in range(k):
+        d = np.zeros(k)
+        d[j] = eps
+        J[:, j] = (resid(d) - resid(-d)) / (2 * eps)
+    dof = max(len(r0) - k, 1)
+    sigma2 = max(float(np.sum(r0 ** 2) / dof), 0.25)
+    try:
+        cov = np.linalg.inv(J.T @ J) * sigma2
+    except np.linalg.LinAlgError:
+        return float("inf")
+    ev = np.linalg.eigvalsh(cov[:3, :3])
+    if not np.all(np.isfinite(ev)):
+        return float("inf")
+    return float(np.degrees(np.sqrt(max(ev.max(), 0.0))))
+
+
+# ---------------------------------------------------------------------------------------------------
+# entry point
+# ---------------------------------------------------------------------------------------------------
+
+def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
+                  config: TwoViewConfig | None = None,
+                  image_sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None)) -> TwoViewResult:
+    """Relative pose ``X_1 = R @ X_0 + t`` of camera 1 w.r.t. camera 0 from matched pixels and known K.
+
+    ``kpts0``/``kpts1`` are (N, 2) matched pixel positions (COLMAP convention) in image 0 / image 1 and
+    ``K0``/``K1`` their 3x3 intrinsics.  Steps: essential matrix (robust + cheirality + refinement); with
+    ``config.detect_degenerate`` also a rotation-only model and a homography; the model is chosen like
+    COLMAP's two-view geometry: rotation-only when the essential inliers' median triangulation angle is
+    below ``min_tri_angle_deg`` or the rotation explains nearly as many matches, the planar pose when the
+    homography explains nearly all essential inliers and its pose is at least as well supported, else the
+    essential pose.  Finally the calibrated failure checks (``min_inliers``, ``min_inlier_ratio``,
+    ``max_rot_sigma_deg``) decide the status.  Never raises on degenerate input: it returns
+    ``status="failed"`` with a reason.
+    """
+    cfg = config or TwoViewConfig()
+    t_start = time.perf_counter()
+    kpts0 = np.asarray(kpts0, np.float64).reshape(-1, 2)
+    kpts1 = np.asarray(kpts1, np.float64).reshape(-1, 2)
+    K0 = np.asarray(K0, np.float64)
+    K1 = np.asarray(K1, np.float64)
+    n = len(kpts0)
+    if len(kpts1) != n:
+        raise ValueError(f"kpts0 ({n}) and kpts1 ({len(kpts1)}) must have the same length")
+
+    def done(res: TwoViewResult) -> TwoViewResult:
+        res.num_matches = n
+        res.seconds = time.perf_counter() - t_start
+        if res.inlier_mask.size == 0:
+            res.inlier_mask = np.zeros(n, bool)
+        return res
+
+    finite = np.all(np.isfinite(kpts0), axis=1) & np.all(np.isfinite(kpts1), axis=1)
+    if n < max(cfg.min_matches, 5) or finite.sum() < max(cfg.min_matches, 5):
+        return done(TwoViewResult("failed", f"too few matches: {int(finite.sum())} (need {max(cfg.min_matches, 5)})"))
+
+    support: dict[str, int] = {}
+    ess = _essential(kpts0, kpts1, K0, K1, cfg, image_sizes)
+    if ess is not None:
+        R_e, t_e, m_e = ess
+        support["essential"] = int(m_e.sum())
+        _, ang, _ = triangulate(kpts0[m_e], kpts1[m_e], K0, K1, R_e, t_e)
+        tri = float(np.median(ang)) if len(ang) else 0.0
+    else:
+        R_e = t_e = m_e = None
+        support["essential"] = 0
+        tri = 0.0
+
+    model, R, t, mask = "", None, None, np.zeros(n, bool)
+    if ess is not None:
+        model, R, t, mask = "essential", R_e, t_e, m_e
+
+    if cfg.detect_degenerate:
+        rot = _rotation_model(kpts0, kpts1, K0, K1, cfg)
+        if rot is not None:
+            support["rotation"] = int(rot[1].sum())
+            n_e, n_r = support["essential"], support["rotation"]
+            small_parallax = ess is None or tri < cfg.min_tri_angle_deg
+            if n_r >= 5 and (small_parallax or n_r >= cfg.max_rot_inlier_ratio * n_e):
+                model, R, t, mask = "rotation", rot[0], np.zeros(3), rot[1]
+        if model == "essential":
+            hom = _homography_pose(kpts0, kpts1, K0, K1, cfg)
+            if hom is not None:
+                support["homography"] = hom[3]
+                if hom[3] > cfg.max_h_inlier_ratio * support["essential"] and np.linalg.norm(hom[1]) > 0:
+                    if hom[2].sum() > m_e.sum():
+                        model, R, t, mask = "homography", hom[0], hom[1], hom[2]
+
+    if R is None:
+        return done(TwoViewResult("failed", "no geometric model could be fitted to the matches", support=support))
+
+    ninl = int(mask.sum())
+    sigma = _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, cfg.max_error_px)
+    res = TwoViewResult("ok", "", R=R, t=t, inlier_mask=mask, num_inliers=ninl, model=model,
+                        tri_angle_deg=tri, rot_sigma_deg=sigma, support=support)
+    if ninl < cfg.min_inliers:
+        res.status, res.reason = "failed", f"too little shared surface: {ninl} inliers (need {cfg.min_inliers})"
+    elif ninl / n < cfg.min_inlier_ratio:
+        res.status, res.reason = "failed", (f"matches are mostly inconsistent: {ninl}/{n} inliers "
+                                            f"({100 * ninl / n:.0f} % < {100 * cfg.min_inlier_ratio:.0f} %)")
+    elif sigma > cfg.max_rot_sigma_deg:
+        res.status, res.reason = "failed", (f"rotation is ill-conditioned: 1-sigma {sigma:.1f} deg "
+                                            f"> {cfg.max_rot_sigma_deg:g} deg ({ninl} inliers)")
+    return done(res)
+
+
+# ---------------------------------------------------------------------------------------------------
+# metric scale
+# ---------------------------------------------------------------------------------------------------
+
+def _depth_from_box(K: np.ndarray, box: np.ndarray, object_size: float) -> tuple[np.ndarray, float]:
+    """Approximate object centre (camera coordinates) from its image box and its 3-D size."""
+    box = np.asarray(box, np.float64)
+    w, h = box[2] - box[0], box[3] - box[1]
+    if w <= 0 or h <= 0:
+        raise ValueError(f"degenerate box {box.tolist()}")
+    f = float(np.sqrt(K[0, 0] * K[1, 1]))
+    depth = f * float(object_size) / max(w, h)
+    c = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2, 1.0])
+    ray = np.linalg.inv(K) @ c
+    return ray / ray[2] * depth, depth
+
+
+def scale_from_box(R: np.ndarray, t: np.ndarray, K0: np.ndarray, box0: np.ndarray, K1: np.ndarray,
+                   box1: np.ndarray, object_size: float | None = None,
+                   center0: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
+    """Metric translation for the relative pose ``X_1 = R X_0 + t`` (``t`` unit) from the object's boxes.
+
+    The object's centre in camera 0 is ``center0`` when known (e.g. from the prompt's object pose: the
+    translation of its ``cam_from_object``), else estimated from ``box0`` (pixels in image 0) and
+    ``object_size`` (the object's largest 3-D extent, in the unit wanted for ``t``): depth
+    ``f * object_size / max(box width, height)`` along the ray through the box centre (approximate: the
+    box of a projection is smaller than the extent for most views).  In camera 1 the centre is predicted
+    the same way from ``box1``.  The scale ``s`` minimises ``|R c0 + s t - c1|``; returns ``(s * t, info)``
+    where info holds ``scale``, ``depth0``, ``depth1`` and ``residual`` (distance left, same unit).
+    For a zero ``t`` (rotation model) the translation is ``c1 - R c0``.
+    """
+    R = np.asarray(R, np.float64)
+    t = np.asarray(t, np.float64).reshape(3)
+    if center0 is None:
+        if object_size is None:
+            raise ValueError("scale_from_box needs object_size (or center0)")
+        c0, d0 = _depth_from_box(np.asarray(K0, np.float64), box0, object_size)
+    else:
+        c0 = np.asarray(center0, np.float64).reshape(3)
+        d0 = float(c0[2])
+    if object_size is None:
+        # object size from the prompt box and the known centre depth
+        b = np.asarray(box0, np.float64)
+        f0 = float(np.sqrt(K0[0, 0] * K0[1, 1]))
+        object_size = d0 * max(b[2] - b[0], b[3] - b[1]) / f0
+    c1, d1 = _depth_from_box(np.asarray(K1, np.float64), box1, object_size)
+    rc0 = R @ c0
+    nt = np.linalg.norm(t)
+    if nt < 1e-12:
+        tm = c1 - rc0
+        return tm, {"scale": float(np.linalg.norm(tm)), "depth0": d0, "depth1": d1, "residual": 0.0}
+    tu = t / nt
+    s = float(tu @ (c1 - rc0))
+    resid = float(np.linalg.norm(rc0 + s * tu - c1))
+    return s * tu, {"scale": s, "depth0": d0, "depth1": d1, "residual": resid}

@@ -1,0 +1,219 @@
+"""Images in, intrinsics priors, masks: everything that touches input files.
+
+Images are read lazily (one at a time, on demand) and returned as RGB uint8 arrays; 16-bit, grayscale,
+RGBA and palette images are converted; EXIF orientation is honoured. Bad files raise :class:`ImageError`
+with a one-line message naming the file.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+IMAGE_EXTENSIONS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+
+class ImageError(ValueError):
+    """An input image is missing, unreadable or not an image (message names the file)."""
+
+
+def list_images(folder: Path | str) -> list[Path]:
+    """Image files of ``folder`` (by extension, sorted by name). Raises ImageError when none exist."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise ImageError(f"image folder does not exist: {folder}")
+    if not folder.is_dir():
+        raise ImageError(f"not a folder: {folder}")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
+                   and not p.name.startswith("."))
+    if not files:
+        raise ImageError(f"no images (png, jpg, ...) in {folder}")
+    return files
+
+
+def _to_rgb_uint8(arr: np.ndarray) -> np.ndarray:
+    if arr.dtype == np.uint16 or arr.dtype == np.int32 or arr.dtype == np.uint32:
+        maxv = 65535.0 if arr.dtype == np.uint16 else float(max(arr.max(), 1))
+        arr = np.clip(arr.astype(np.float64) / maxv * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    elif arr.dtype in (np.float32, np.float64):
+        scale = 255.0 if arr.max() <= 1.0 else 1.0
+        arr = np.clip(arr * scale + 0.5, 0, 255).astype(np.uint8)
+    elif arr.dtype == bool:
+        arr = arr.astype(np.uint8) * 255
+    elif arr.dtype != np.uint8:
+        arr = np.clip(arr, 0, 255).astype(np.uint8)
+    if arr.ndim == 2:
+        arr = np.repeat(arr[:, :, None], 3, axis=2)
+    elif arr.ndim == 3 and arr.shape[2] == 4:
+        rgb = arr[:, :, :3].astype(np.float32)
+        a = arr[:, :, 3:4].astype(np.float32) / 255.0
+        arr = (rgb * a + 0.0 * (1 - a)).astype(np.uint8) if (a < 1).any() else arr[:, :, :3]
+    elif arr.ndim == 3 and arr.shape[2] == 2:  # LA
+        arr = np.repeat(arr[:, :, :1], 3, axis=2)
+    elif arr.ndim == 3 and arr.shape[2] == 1:
+        arr = np.repeat(arr, 3, axis=2)
+    if arr.ndim != 3 or arr.shape[2] != 3:
+        raise ValueError(f"unsupported image layout {arr.shape}")
+    return np.ascontiguousarray(arr)
+
+
+def load_image(path: Path | str, with_alpha: bool = False):
+    """Read an image file as (H, W, 3) uint8 RGB, EXIF orientation applied.
+
+    With ``with_alpha`` returns ``(rgb, alpha_mask_or_None)`` where the mask is True where alpha > 127
+    (RGBA inputs such as NeRF renders carry an exact object mask). Raises :class:`ImageError`.
+    """
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.exists():
+        raise ImageError(f"image not found: {path}")
+    if not path.is_file():
+        raise ImageError(f"not a file: {path}")
+    try:
+        with Image.open(path) as im:
+            im = ImageOps.exif_transpose(im)
+            im.load()
+            alpha = None
+            if im.mode == "P":
+                im = im.convert("RGBA" if "transparency" in im.info else "RGB")
+            if im.mode in ("RGBA", "LA", "PA"):
+                alpha = np.asarray(im.getchannel("A")) > 127
+                im = im.convert("RGBA")
+                arr = np.asarray(im)
+                arr = arr[:, :, :3].copy()
+                if not alpha.all():  # composite on black so transparent areas carry no texture
+                    arr[~alpha] = 0
+            elif im.mode in ("I;16", "I;16B", "I;16L", "I"):
+                arr = _to_rgb_uint8(np.asarray(im))
+            elif im.mode == "F":
+                arr = _to_rgb_uint8(np.asarray(im))
+            else:
+                arr = np.asarray(im.convert("RGB"))
+    except UnidentifiedImageError:
+        raise ImageError(f"not an image (or an unsupported format): {path}") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ImageError(f"cannot read image {path}: {msg}") from None
+    arr = _to_rgb_uint8(arr)
+    if arr.shape[0] < 8 or arr.shape[1] < 8:
+        raise ImageError(f"image too small ({arr.shape[1]}x{arr.shape[0]}): {path}")
+    if with_alpha:
+        if alpha is not None and alpha.all():
+            alpha = None
+        return arr, alpha
+    return arr
+
+
+def image_size(path: Path | str) -> tuple[int, int]:
+    """(width, height) after EXIF orientation, read from the header only."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            orient = im.getexif().get(0x0112, 1)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+        raise ImageError(f"not an image or unreadable: {path}") from None
+    return (h, w) if orient in (5, 6, 7, 8) else (w, h)
+
+
+def exif_focal_px(path: Path | str) -> float | None:
+    """Focal length in pixels from EXIF (35 mm equivalent, or focal length + sensor resolution), or None."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            exif = im.getexif()
+            w, h = im.size
+            sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
+    except Exception:
+        return None
+    f35 = sub.get(0xA405) or exif.get(0xA405)
+    if f35:
+        try:
+            f35 = float(f35)
+            if f35 > 0:
+                return f35 / 36.0 * max(w, h)
+        except (TypeError, ValueError):
+            pass
+    f_mm = sub.get(0x920A) or exif.get(0x920A)
+    xres = sub.get(0xA20E)
+    unit = sub.get(0xA210, 2)
+    if f_mm and xres:
+        try:
+            f_mm, xres = float(f_mm), float(xres)
+            per_mm = {2: 1 / 25.4, 3: 1 / 10.0, 4: 1.0}.get(int(unit), 1 / 25.4)
+            return f_mm * xres * per_mm
+        except (TypeError, ValueError, ZeroDivisionError):
+            return None
+    return None
+
+
+@dataclass
+class Intrinsics:
+    """Pinhole intrinsics in COLMAP pixel convention; ``source`` says where they came from."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    source: str = "given"
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+
+    @staticmethod
+    def from_K(K: np.ndarray, source: str = "given") -> "Intrinsics":
+        K = np.asarray(K, dtype=np.float64)
+        return Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], source)
+
+
+PRIOR_FOCAL_FACTOR = 1.2
+
+
+def parse_intrinsics(text: str) -> Intrinsics:
+    """Parse ``fx,fy,cx,cy`` (or ``f,cx,cy``); raises ValueError with a one-line message."""
+    try:
+        vals = [float(v) for v in str(text).replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise ValueError(f"invalid intrinsics {text!r}: expected fx,fy,cx,cy (numbers)") from None
+    if len(vals) == 3:
+        vals = [vals[0], vals[0], vals[1], vals[2]]
+    if len(vals) != 4:
+        raise ValueError(f"invalid intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy")
+    if not all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0 or vals[2] < 0 or vals[3] < 0:
+        raise ValueError(f"invalid intrinsics {text!r}: focal lengths must be > 0 and the principal point >= 0")
+    return Intrinsics(*vals, source="given")
+
+
+def intrinsics_prior(path: Path | str | None, width: int, height: int) -> Intrinsics:
+    """Documented prior: EXIF focal when present, else focal = 1.2 * max(w, h); principal point at the centre."""
+    f = exif_focal_px(path) if path is not None else None
+    if f is not None and f > 0:
+        return Intrinsics(f, f, width / 2.0, height / 2.0, source="exif")
+    f = PRIOR_FOCAL_FACTOR * max(width, height)
+    return Intrinsics(f, f, width / 2.0, height / 2.0, source="prior 1.2*max(w,h)")
+
+
+def save_mask(path: Path | str, mask: np.ndarray) -> None:
+    """Write a bool mask as an 8-bit PNG (255 = object), atomically."""
+    import cv2
+
+    from .sfm.state import atomic_write_bytes
+
+    ok, buf = cv2.imencode(".png", (np.asarray(mask) > 0).astype(np.uint8) * 255)
+    if not ok:
+        raise OSError(f"could not encode mask {path}")
+    atomic_write_bytes(Path(path), buf.tobytes())
+
+
+def load_mask(path: Path | str) -> np.ndarray:
+    import cv2
+
+    m = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if m is None:
+        raise ImageError(f"cannot read mask {path}")
+    return m > 127

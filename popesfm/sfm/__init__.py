@@ -1,0 +1,1 @@
+"""Incremental object-centric structure-from-motion (tracks, mapper, run state)."""

@@ -1,0 +1,762 @@
+"""The incremental object reconstruction: ``popesfm reconstruct images/ --prompt obj.png``.
+
+The loop, in the order it runs (each step a short function below)::
+
+    views   = list + intrinsics priors                     (io)
+    detect  = per view: segment -> retrieve -> re-rank     (detect.Detector; or --masks)   [cached]
+    pairs   = prompt x every view  +  each view x its k most similar views                 (matching)
+    match   = matcher on the object crops, back to full-image pixels                       [cached]
+    db      = quantised keypoints + matches + verified two-view geometries                 (database)
+    init    = POPE two-view pose prompt <-> best view, triangulate                         (twoview)
+    loop    { next-best view -> PnP -> triangulate -> local GTSAM BA -> filter -> checkpoint }
+    finish  = global GTSAM BA, retriangulate, filter, write OUT/                           (state)
+
+The correspondence graph, next-best-view selection (most visible 3-D points), PnP registration
+(LO-RANSAC + refinement, as ``pycolmap.estimate_and_refine_absolute_pose``), track continuation,
+merging and filtering are pycolmap's ``IncrementalMapper``; bundle adjustment is GTSAM
+(:mod:`popesfm.geometry.bundle`).  Views that fail are retried each time the model has grown (up to
+``max_reg_trials``) and keep a precise reason.
+
+Poses in the output follow pycolmap: ``cam_from_world`` (OpenCV axes); the world frame is the prompt
+camera's frame (its pose is the identity) and the unit of length is the distance between the prompt
+camera and the first registered view unless ``object_size`` is given.
+"""
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..config import ModelConfig
+from ..io import ImageError, Intrinsics, image_size, intrinsics_prior, list_images, load_image, parse_intrinsics
+from ..io import save_mask
+from .state import OutputLayout, atomic_write_json, read_report, write_model_atomic
+from .views import View
+
+log = logging.getLogger("popesfm.mapper")
+
+
+class ReconstructError(RuntimeError):
+    """A reconstruction could not start or finish; the message is one line and says what to do."""
+
+
+@dataclass
+class MapperConfig:
+    """Constants of the incremental mapper (all overridable: ``--set mapper.KEY=VALUE``)."""
+
+    num_neighbors: int = 5  # each view is matched to its k most similar views (+ the prompt)
+    crop_size: int = 640  # longer side of the object crops the matcher sees
+    crop_enlarge: float = 1.3  # crop = object box enlarged by this factor
+    cell_size: float = 2.0  # keypoint quantisation cell (px) for track building
+    min_pair_inliers: int = 15  # verified matches for a pair to enter the graph
+    pair_max_error: float = 4.0  # px, two-view RANSAC threshold
+    init_candidates: int = 5  # views tried for the bootstrap with the prompt
+    init_min_points: int = 30  # triangulated points for a bootstrap to be accepted
+    init_min_tri_angle: float = 1.0  # deg, median triangulation angle of the bootstrap
+    abs_pose_min_inliers: int = 30
+    abs_pose_min_inlier_ratio: float = 0.25
+    abs_pose_max_error: float = 8.0  # px
+    filter_max_reproj_error: float = 4.0  # px
+    filter_min_tri_angle: float = 1.5  # deg
+    local_ba_images: int = 6
+    global_ba_every: int = 5  # global BA every N registered views (and at the end)
+    max_reg_trials: int = 3  # a failing view is retried this often as the model grows
+    camera_model: str = "SIMPLE_RADIAL"
+    use_background: bool = False  # also match the static background (not object-centric)
+    seed: int = 0
+
+
+@dataclass
+class ReconstructConfig:
+    """Everything :func:`reconstruct` needs; ``--set section.key=value`` reaches every field."""
+
+    models: ModelConfig = field(default_factory=ModelConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    detect: Any = None  # popesfm.detect.DetectConfig (filled lazily)
+    bundle: Any = None  # popesfm.geometry.bundle.BundleConfig (filled lazily)
+    twoview: Any = None  # popesfm.geometry.twoview.TwoViewConfig (filled lazily)
+
+    def __post_init__(self) -> None:
+        if self.detect is None:
+            try:
+                from ..detect import DetectConfig
+
+                self.detect = DetectConfig()
+            except ImportError:  # TEMP until detect.py lands
+                pass
+        if self.bundle is None:
+            from ..geometry.bundle import BundleConfig
+
+            self.bundle = BundleConfig()
+        if self.twoview is None:
+            from ..geometry.twoview import TwoViewConfig
+
+            self.twoview = TwoViewConfig()
+
+
+@dataclass
+class ReconstructResult:
+    """Summary of a run. ``reconstruction`` is the pycolmap model (cam_from_world poses, prompt frame)."""
+
+    out_dir: Path
+    reconstruction: Any
+    report: dict
+    num_registered: int
+    num_views: int
+
+    @property
+    def ok(self) -> bool:
+        return self.num_registered >= 1
+
+
+# --------------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------------
+
+def _prepare_out(out_dir: Path, resume: bool, overwrite: bool) -> OutputLayout:
+    layout = OutputLayout(Path(out_dir))
+    if layout.root.exists() and any(layout.root.iterdir()):
+        if resume:
+            if not layout.report.is_file():
+                raise ReconstructError(f"--resume: {layout.root} has no report.json to resume from")
+        elif overwrite:
+            import shutil
+
+            for child in ("sparse", "masks", "cache", "report.json", "points.ply", "log.txt"):
+                p = layout.root / child
+                if p.is_dir():
+                    shutil.rmtree(p)
+                elif p.exists():
+                    p.unlink()
+        else:
+            raise ReconstructError(
+                f"output folder {layout.root} exists and is not empty; pass --resume to continue it or "
+                f"--overwrite to start again")
+    layout.root.mkdir(parents=True, exist_ok=True)
+    layout.masks.mkdir(exist_ok=True)
+    layout.cache.mkdir(exist_ok=True)
+    return layout
+
+
+def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | None,
+                       prompt_intrinsics: str | None) -> tuple[View, list[View], list[dict]]:
+    """The prompt view and the image views (header reads only), plus per-file problems."""
+    files = list_images(images_dir)
+    given = parse_intrinsics(intrinsics) if intrinsics else None
+    problems: list[dict] = []
+    views: list[View] = []
+    for p in files:
+        try:
+            w, h = image_size(p)
+        except ImageError as exc:
+            problems.append({"name": p.name, "status": "failed", "reason": str(exc)})
+            continue
+        if given is not None:
+            intr = given
+        else:
+            intr = intrinsics_prior(p, w, h)
+        K = intr.K
+        views.append(View(name=p.name, path=p, width=w, height=h, K=K, intrinsics_source=intr.source,
+                          camera_key=(w, h, round(K[0, 0], 3), round(K[1, 1], 3), round(K[0, 2], 3),
+                                      round(K[1, 2], 3))))
+    try:
+        pw, ph = image_size(prompt_path)
+    except ImageError as exc:
+        raise ReconstructError(f"prompt: {exc}") from None
+    if prompt_intrinsics:
+        pK = parse_intrinsics(prompt_intrinsics).K
+        psrc = "given"
+    else:
+        # A prompt is usually a crop of a photo taken with a camera like the views': same focal length,
+        # principal point at the crop's centre.
+        f = float(np.median([v.K[0, 0] for v in views])) if views else 1.2 * max(pw, ph)
+        pK = Intrinsics(f, f, pw / 2, ph / 2).K
+        psrc = "views' focal, centred principal point"
+    pname = prompt_path.name
+    if any(v.name == pname for v in views):
+        pname = "prompt_" + pname
+    prompt = View(name=pname, path=prompt_path, width=pw, height=ph, K=pK, intrinsics_source=psrc,
+                  is_prompt=True, camera_key=("prompt",))
+    return prompt, views, problems
+
+
+# --------------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------------
+
+class _Run:
+    """State of one reconstruction run (kept small: paths, views, the report; pixels are loaded lazily)."""
+
+    def __init__(self, layout: OutputLayout, config: ReconstructConfig, observer=None):
+        self.layout = layout
+        self.cfg = config
+        self.obs = observer
+        self.t0 = time.time()
+        self.report: dict[str, Any] = {}
+        self.prompt: View | None = None
+        self.views: list[View] = []
+        self.all: list[View] = []  # prompt first, then views (index = position in the database - 1)
+        self.rec = None
+        self.mapper = None
+        self.cache = None
+        self.seconds: dict[str, float] = {}
+        self._models: dict[str, Any] = {}
+
+    # ---------------------------------------------------------------- helpers
+    def stage(self, name: str, view: str | None = None, image=None, mask=None) -> None:
+        self.report["stage"] = name
+        if self.obs is not None:
+            try:
+                self.obs.on_stage(view or "", name, image=image, mask=mask)
+            except Exception as exc:  # the viewer must never stop a run
+                log.warning("viewer: %s", exc)
+
+    def timed(self, key: str, t: float) -> None:
+        self.seconds[key] = self.seconds.get(key, 0.0) + (time.time() - t)
+
+    def view_entry(self, v: View) -> dict:
+        e = {"name": v.name, "status": v.status, "reason": v.reason}
+        e.update(v.info)
+        return e
+
+    def write_report(self, finished: bool = False) -> None:
+        rec = self.rec
+        reg = sum(1 for v in self.views if v.status == "registered")
+        totals = {"registered": reg, "views": len(self.views), "points": 0, "mean_track_length": 0.0,
+                  "mean_reprojection_error": 0.0, "seconds": round(time.time() - self.t0 + self.report.get(
+                      "previous_seconds", 0.0), 2), "stage_seconds": {k: round(v, 2) for k, v in self.seconds.items()}}
+        if rec is not None and rec.num_points3D() > 0:
+            totals["points"] = int(rec.num_points3D())
+            totals["mean_track_length"] = round(float(rec.compute_mean_track_length()), 3)
+            totals["mean_reprojection_error"] = round(float(rec.compute_mean_reprojection_error()), 4)
+        self.report.update({
+            "version": 1,
+            "images_dir": str(Path(self.report["images_dir"]).resolve()),
+            "prompt": {"name": self.prompt.name, "path": str(Path(self.prompt.path).resolve()),
+                       "status": self.prompt.status, "intrinsics": self.prompt.intrinsics_source},
+            "views": [self.view_entry(v) for v in self.views] + self.report.get("unreadable", []),
+            "totals": totals,
+            "finished": finished,
+        })
+        atomic_write_json(self.layout.report, self.report)
+
+    def checkpoint(self) -> None:
+        if self.rec is not None and self.rec.num_reg_images() > 0:
+            write_model_atomic(self.rec, self.layout.sparse)
+        self.write_report()
+        if self.obs is not None and self.rec is not None:
+            try:
+                self.obs.on_update(self.rec, self.report)
+            except Exception as exc:
+                log.warning("viewer: %s", exc)
+
+    def model(self, kind: str):
+        if kind not in self._models:
+            mc = self.cfg.models
+            if kind == "matcher":
+                from ..models.match import build_matcher
+
+                self._models[kind] = build_matcher(mc.matcher, mc)
+            elif kind == "detector":
+                from ..detect import Detector
+
+                self._models[kind] = Detector(mc, self.cfg.detect)
+            elif kind == "descriptor":
+                from ..models.describe import build_descriptor
+
+                seg = self.model("detector").segmenter if hasattr(self.model("detector"), "segmenter") else None
+                self._models[kind] = build_descriptor(mc.descriptor, mc, segmenter=seg)
+        return self._models[kind]
+
+
+def _detect(run: _Run, masks_dir: Path | None) -> None:
+    """Per view: the object's mask and box (user masks when given, else the detector), cached."""
+    det_cache = run.layout.cache / "detections"
+    det_cache.mkdir(parents=True, exist_ok=True)
+    prompt = run.prompt
+    prompt_img, prompt_alpha = load_image(prompt.path, with_alpha=True)
+    prompt_mask = prompt_alpha
+    if masks_dir is not None and (Path(masks_dir) / (Path(prompt.path).name)).exists():
+        from ..io import load_mask
+
+        prompt_mask = load_mask(Path(masks_dir) / Path(prompt.path).name)
+    if prompt_mask is None:
+        prompt_mask = np.ones(prompt_img.shape[:2], bool)
+    save_mask(run.layout.mask_path(prompt.name), prompt_mask)
+    prompt.mask_path = run.layout.mask_path(prompt.name)
+    from ..crop import mask_box
+
+    prompt.box = mask_box(prompt_mask)
+    for v in run.views:
+        cache_file = det_cache / f"{v.name}.npz"
+        mpath = run.layout.mask_path(v.name)
+        if cache_file.is_file() and (mpath.is_file() or not bool(np.load(cache_file)["found"])):
+            d = np.load(cache_file, allow_pickle=False)
+            v.info["detection"] = {"score": float(d["score"]), "reason": str(d["reason"])}
+            if bool(d["found"]):
+                v.box, v.mask_path, v.status = d["box"], mpath, "detected"
+            else:
+                v.status, v.reason = "failed", str(d["reason"])
+            continue
+        t = time.time()
+        run.stage("detect", v.name)
+        try:
+            image = v.load()
+        except ImageError as exc:
+            v.status, v.reason = "failed", str(exc)
+            continue
+        found, score, reason, mask = False, 0.0, "", None
+        if masks_dir is not None:
+            cand = [Path(masks_dir) / v.name, Path(masks_dir) / (Path(v.name).stem + ".png"),
+                    Path(masks_dir) / (v.name + ".png")]
+            mp = next((c for c in cand if c.is_file()), None)
+            if mp is None:
+                reason = f"no mask for {v.name} in {masks_dir}"
+            else:
+                from ..io import load_mask
+
+                mask = load_mask(mp)
+                if mask.shape != image.shape[:2]:
+                    reason = f"mask {mp.name} is {mask.shape[1]}x{mask.shape[0]}, image is {v.width}x{v.height}"
+                    mask = None
+                elif mask.sum() < 64:
+                    reason = f"mask {mp.name} is (nearly) empty"
+                    mask = None
+                else:
+                    found, score = True, 1.0
+        else:
+            det = run.model("detector").detect(prompt_img, prompt_mask, image)
+            score = float(getattr(det, "score", 0.0))
+            if det.ok:
+                found, mask = True, det.mask
+            else:
+                reason = det.reason or "object not found"
+        if found:
+            save_mask(mpath, mask)
+            v.box, v.mask_path, v.status = mask_box(mask), mpath, "detected"
+        else:
+            v.status, v.reason = "failed", reason
+        np.savez(cache_file.with_name(cache_file.name + ".tmp.npz"), found=found, score=score, reason=reason,
+                 box=v.box if v.box is not None else np.zeros(4))
+        cache_file.with_name(cache_file.name + ".tmp.npz").replace(cache_file)
+        v.info["detection"] = {"score": round(score, 4), "reason": reason}
+        v.info.setdefault("seconds", {})["detect"] = round(time.time() - t, 3)
+        run.stage("detect", v.name, image=image, mask=mask)
+        run.timed("detect", t)
+        run.write_report()
+
+
+def _match(run: _Run) -> dict[tuple[int, int], Any]:
+    """Select pairs and match them on object crops (cached). Keys are indices into ``run.all``."""
+    from .matching import match_views, select_pairs
+
+    mc = run.cfg.mapper
+    active = [i for i, v in enumerate(run.all) if v.is_prompt or v.status == "detected"]
+    descs = None
+    k = mc.num_neighbors
+    if len(active) > k + 2:
+        t = time.time()
+        run.stage("describe")
+        dcache = run.layout.cache / "descriptors.npz"
+        names = [run.all[i].name for i in active]
+        if dcache.is_file():
+            d = np.load(dcache, allow_pickle=False)
+            if list(d["names"]) == names:
+                descs = d["desc"]
+        if descs is None:
+            try:
+                desc = run.model("descriptor")
+                crops = [run.all[i].crop(224, mc.crop_enlarge) for i in active]
+                descs = desc.embed([c.image for c in crops], [c.mask for c in crops])
+                np.savez(dcache, names=np.array(names), desc=descs)
+            except Exception as exc:  # descriptor unavailable: fall back to file order
+                log.warning("descriptor unavailable (%s); pairing views by file order", exc)
+                descs = None
+        run.timed("describe", t)
+    full = None
+    if descs is not None:
+        full = np.zeros((len(run.all), descs.shape[1]), np.float32)
+        full[active] = descs
+    sub_pairs = select_pairs(len(active), None if descs is None else descs, k, prompt_index=0)
+    pairs = [(active[a], active[b]) for a, b in sub_pairs]
+    out: dict[tuple[int, int], Any] = {}
+    matcher = None
+    for n, (i, j) in enumerate(pairs):
+        a, b = run.all[i], run.all[j]
+        t = time.time()
+        cached = (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file()
+        if not cached:
+            run.stage(f"match {n + 1}/{len(pairs)}", b.name)
+            matcher = matcher or run.model("matcher")
+        out[(i, j)] = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
+                                  object_centric=not mc.use_background, cache_dir=run.layout.cache)
+        run.timed("match", t)
+    run.report["pairs"] = len(pairs)
+    return out
+
+
+def _mapper_options(run: _Run):
+    import pycolmap
+
+    mc = run.cfg.mapper
+    o = pycolmap.IncrementalMapperOptions()
+    o.abs_pose_min_num_inliers = mc.abs_pose_min_inliers
+    o.abs_pose_min_inlier_ratio = mc.abs_pose_min_inlier_ratio
+    o.abs_pose_max_error = mc.abs_pose_max_error
+    o.filter_max_reproj_error = mc.filter_max_reproj_error
+    o.filter_min_tri_angle = mc.filter_min_tri_angle
+    o.ba_local_num_images = mc.local_ba_images
+    o.max_reg_trials = mc.max_reg_trials
+    refine = any(v.intrinsics_source != "given" for v in run.views)
+    o.abs_pose_refine_focal_length = refine
+    o.abs_pose_refine_extra_params = refine
+    o.random_seed = mc.seed
+    o.num_threads = max(1, os.cpu_count() or 1)
+    return o
+
+
+def _tri_options():
+    import pycolmap
+
+    t = pycolmap.IncrementalTriangulatorOptions()
+    return t
+
+
+def _bundle(run: _Run, image_ids: list[int] | None, stage: str) -> None:
+    from ..geometry.bundle import bundle_adjust
+
+    t = time.time()
+    run.stage(stage)
+    prompt_id = run.prompt.image_id
+    cfg = dataclasses.replace(run.cfg.bundle)
+    if any(v.intrinsics_source != "given" for v in run.views):  # a prior: refine it
+        cfg.refine_focal_length = True
+        cfg.refine_extra_params = True
+    # Gauge: the prompt camera (identity pose) is held constant; it is never an optimised image, so its
+    # own camera's intrinsics stay as given.
+    fixed = [prompt_id] if run.rec.exists_image(prompt_id) and run.rec.image(prompt_id).has_pose else []
+    if image_ids is not None:
+        image_ids = [i for i in image_ids if i not in fixed]
+    rep = bundle_adjust(run.rec, image_ids=image_ids, fixed_image_ids=fixed, config=cfg)
+    run.report.setdefault("bundle", []).append(
+        {"stage": stage, "images": None if image_ids is None else len(image_ids),
+         "initial_rmse": round(float(rep.initial_rmse), 4), "final_rmse": round(float(rep.final_rmse), 4),
+         "seconds": round(float(rep.seconds), 3)})
+    run.timed("bundle", t)
+
+
+def _register_initial(run: _Run, pair_stats) -> bool:
+    """Bootstrap: POPE two-view pose between the prompt and the best few views; keep the best."""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    from ..geometry.twoview import relative_pose
+
+    mc = run.cfg.mapper
+    opts = _mapper_options(run)
+    tri = _tri_options()
+    cands = sorted(((st.num_inliers, j) for (i, j), st in pair_stats.items() if i == 0 and
+                    st.num_inliers >= mc.min_pair_inliers), reverse=True)[: mc.init_candidates]
+    if not cands:
+        run.report["bootstrap"] = {"status": "failed", "reason": "no view shares enough verified matches with "
+                                   f"the prompt (need {mc.min_pair_inliers})"}
+        return False
+    tried = []
+    best = None
+    graph = run.cache.correspondence_graph
+    prompt = run.prompt
+    for n_in, j in cands:
+        v = run.all[j]
+        corr = graph.find_correspondences_between_images(prompt.image_id, v.image_id)
+        corr = np.asarray(corr, dtype=np.int64).reshape(-1, 2)
+        kp0 = np.asarray(run.db.read_keypoints(prompt.image_id))[:, :2]
+        kp1 = np.asarray(run.db.read_keypoints(v.image_id))[:, :2]
+        x0, x1 = kp0[corr[:, 0]], kp1[corr[:, 1]]
+        tv = relative_pose(x0, x1, prompt.K, v.K, run.cfg.twoview)
+        entry = {"view": v.name, "verified_matches": int(n_in), "status": "ok" if tv.ok else "failed",
+                 "reason": tv.reason, "inliers": int(tv.num_inliers), "model": tv.model}
+        if tv.ok and (tv.model == "rotation" or tv.t is None or np.linalg.norm(tv.t) < 1e-9):
+            entry.update({"status": "failed", "reason": "no parallax (rotation-only pair)"})
+        if entry["status"] != "ok":
+            tried.append(entry)
+            continue
+        # trial registration: triangulate and measure
+        rec = pycolmap.Reconstruction()
+        mapper = pycolmap.IncrementalMapper(run.cache)
+        mapper.begin_reconstruction(rec)
+        t = np.asarray(tv.t, float).ravel()
+        t = t / max(np.linalg.norm(t), 1e-12)
+        rel = pycolmap.Rigid3d(pycolmap.Rotation3d(Rotation.from_matrix(tv.R).as_quat()), t)
+        mapper.register_initial_image_pair(opts, prompt.image_id, v.image_id, rel)
+        mapper.triangulate_image(tri, prompt.image_id)
+        mapper.triangulate_image(tri, v.image_id)
+        npts = rec.num_points3D()
+        angle = 0.0
+        if npts:
+            c0 = rec.image(prompt.image_id).projection_center()
+            c1 = rec.image(v.image_id).projection_center()
+            xyz = np.array([p.xyz for p in rec.points3D.values()])
+            r0, r1 = xyz - c0, xyz - c1
+            cosang = np.sum(r0 * r1, 1) / np.maximum(np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1), 1e-12)
+            angle = float(np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1)))))
+        entry.update({"points": int(npts), "median_tri_angle": round(angle, 2)})
+        tried.append(entry)
+        score = npts * min(angle, 10.0)
+        if npts >= mc.init_min_points and angle >= mc.init_min_tri_angle and (best is None or score > best[0]):
+            if best is not None:
+                best[2].end_reconstruction(True)
+            best = (score, rec, mapper, v)
+        else:
+            mapper.end_reconstruction(True)
+            entry["status"] = "rejected"
+            entry["reason"] = (f"{npts} points < {mc.init_min_points}" if npts < mc.init_min_points else
+                               f"median triangulation angle {angle:.2f} deg < {mc.init_min_tri_angle}")
+    run.report["bootstrap"] = {"tried": tried}
+    if best is None:
+        run.report["bootstrap"]["status"] = "failed"
+        run.report["bootstrap"]["reason"] = "no bootstrap pair with the prompt: " + "; ".join(
+            f"{e['view']}: {e['reason']}" for e in tried)
+        return False
+    _, run.rec, run.mapper, v = best
+    run.report["bootstrap"].update({"status": "ok", "view": v.name})
+    prompt.status = "registered"
+    v.status, v.reason = "registered", ""
+    v.info["registered_as"] = "bootstrap"
+    return True
+
+
+def _failure_reason(run: _Run, v: View) -> str:
+    """A precise reason why ``v`` does not register now (numbers included)."""
+    mc = run.cfg.mapper
+    obs = run.mapper.observation_manager
+    try:
+        nvis = int(obs.num_visible_points3D(v.image_id))
+    except Exception:
+        nvis = -1
+    ncorr = int(run.cache.correspondence_graph.num_correspondences_for_image(v.image_id))
+    if ncorr == 0:
+        return "no verified matches with the prompt or its neighbours"
+    if 0 <= nvis < mc.abs_pose_min_inliers:
+        return f"PnP: {nvis} 2D-3D correspondences < {mc.abs_pose_min_inliers}"
+    # enough correspondences: run PnP here to report its inliers
+    try:
+        import pycolmap
+
+        pts2, pts3 = [], []
+        img = run.rec.image(v.image_id)
+        for idx, p2 in enumerate(img.points2D):
+            for c in run.cache.correspondence_graph.find_correspondences(v.image_id, idx):
+                other = run.rec.image(c.image_id)
+                if not other.has_pose:
+                    continue
+                q = other.points2D[c.point2D_idx]
+                if q.has_point3D():
+                    pts2.append(p2.xy)
+                    pts3.append(run.rec.point3D(q.point3D_id).xyz)
+                    break
+        if len(pts2) >= 4:
+            eo = pycolmap.AbsolutePoseEstimationOptions()
+            eo.ransac.max_error = mc.abs_pose_max_error
+            res = pycolmap.estimate_and_refine_absolute_pose(np.array(pts2), np.array(pts3),
+                                                             run.rec.camera(img.camera_id), eo)
+            n_in = 0 if res is None else int(np.sum(res["inlier_mask"]))
+            ratio = n_in / max(len(pts2), 1)
+            if n_in < mc.abs_pose_min_inliers:
+                return f"PnP: {n_in} inliers < {mc.abs_pose_min_inliers} (of {len(pts2)} 2D-3D correspondences)"
+            if ratio < mc.abs_pose_min_inlier_ratio:
+                return f"PnP: inlier ratio {ratio:.2f} < {mc.abs_pose_min_inlier_ratio} ({n_in} of {len(pts2)})"
+    except Exception as exc:  # reason reporting must never break the run
+        log.debug("failure reason: %s", exc)
+    return f"PnP failed with {nvis} visible 3D points"
+
+
+def _incremental(run: _Run) -> None:
+    """Register views one by one (next-best first), triangulate, refine, checkpoint after each."""
+    mc = run.cfg.mapper
+    opts = _mapper_options(run)
+    tri = _tri_options()
+    by_id = {v.image_id: v for v in run.all}
+    since_global = 0
+    while True:
+        t = time.time()
+        run.stage("next view")
+        nxt = [i for i in run.mapper.find_next_images(opts, False) if by_id[i].status != "registered"]
+        registered_id = None
+        for iid in nxt:
+            v = by_id[iid]
+            run.stage("register", v.name)
+            if run.mapper.register_next_image(opts, iid):
+                registered_id = iid
+                break
+        run.timed("register", t)
+        if registered_id is None:
+            break
+        v = by_id[registered_id]
+        v.status, v.reason = "registered", ""
+        t = time.time()
+        run.stage("triangulate", v.name)
+        run.mapper.triangulate_image(tri, registered_id)
+        run.timed("triangulate", t)
+        v.info["num_points2D_with_3D"] = int(run.rec.image(registered_id).num_points3D)
+        local = [registered_id] + [i for i in run.mapper.find_local_bundle(opts, registered_id)]
+        _bundle(run, local, "local bundle adjustment")
+        run.mapper.complete_and_merge_tracks(tri)
+        run.mapper.filter_points(opts)
+        since_global += 1
+        if since_global >= mc.global_ba_every:
+            _global_refine(run, opts, tri)
+            since_global = 0
+        run.checkpoint()
+
+
+def _global_refine(run: _Run, opts, tri) -> None:
+    _bundle(run, None, "global bundle adjustment")
+    run.mapper.retriangulate(tri)
+    run.mapper.complete_and_merge_tracks(tri)
+    run.mapper.filter_points(opts)
+
+
+def _write_ply(run: _Run) -> None:
+    rec = run.rec
+    for iid, img in rec.images.items():
+        if not img.has_pose:
+            continue
+        v = next(v for v in run.all if v.image_id == iid)
+        try:
+            rec.extract_colors_for_image(iid, str(Path(v.path).parent))
+        except Exception as exc:
+            log.debug("colours of %s: %s", v.name, exc)
+    from .state import atomic_write_bytes
+
+    tmp = run.layout.ply.with_name(".points.tmp.ply")
+    rec.export_PLY(str(tmp))
+    atomic_write_bytes(run.layout.ply, tmp.read_bytes())
+    tmp.unlink(missing_ok=True)
+
+
+def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config: ReconstructConfig | None = None,
+                *, intrinsics: str | None = None, prompt_intrinsics: str | None = None,
+                masks: str | Path | None = None, resume: bool = False, overwrite: bool = False,
+                observer=None, progress: bool = False) -> ReconstructResult:
+    """Reconstruct the prompted object from a folder of images; writes ``out/`` (see popesfm.sfm.state).
+
+    ``intrinsics`` / ``prompt_intrinsics``: ``"fx,fy,cx,cy"`` (COLMAP pixel convention); without them a
+    prior (EXIF, else focal 1.2 * max(w, h)) is used and refined.  ``masks``: a folder of object masks
+    (same names as the images) that replaces detection.  Returns the pycolmap model whose poses are
+    ``cam_from_world`` with the prompt camera at the identity.
+    """
+    cfg = config or ReconstructConfig()
+    images, prompt = Path(images), Path(prompt)
+    layout = _prepare_out(Path(out), resume, overwrite)
+    run = _Run(layout, cfg, observer)
+    if resume:
+        prev = read_report(layout.root)
+        run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
+    try:
+        p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
+    except ImageError as exc:
+        raise ReconstructError(str(exc)) from None
+    run.prompt, run.views, run.all = p, views, [p] + views
+    run.report.update({"images_dir": str(images), "unreadable": problems, "config": _config_dict(cfg),
+                       "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
+                                      "prompt": p.intrinsics_source}})
+    if observer is not None:
+        try:
+            observer.on_start([v.name for v in views], p.name)
+        except Exception as exc:
+            log.warning("viewer: %s", exc)
+    _detect(run, Path(masks) if masks else None)
+    pair_matches = _match(run)
+    from .database import build_database, make_camera
+
+    t = time.time()
+    run.stage("verify pairs")
+    cameras = {}
+    for v in run.all:
+        if v.camera_key not in cameras:
+            cameras[v.camera_key] = make_camera("PINHOLE" if v.is_prompt else cfg.mapper.camera_model,
+                                                v.width, v.height, v.K, len(cameras) + 1)
+    db_path = layout.cache / "database.db"
+    stats = build_database(db_path, run.all, cameras, pair_matches, cfg.mapper.cell_size,
+                           cfg.mapper.min_pair_inliers, cfg.mapper.pair_max_error)
+    run.report["pair_stats"] = {f"{run.all[i].name}|{run.all[j].name}": [s.num_matches, s.num_inliers]
+                                for (i, j), s in stats.items()}
+    for (i, j), s in stats.items():
+        if i == 0:
+            run.all[j].info["prompt_matches"] = [s.num_matches, s.num_inliers]
+    run.timed("verify", t)
+    import pycolmap
+
+    run.db = pycolmap.Database.open(str(db_path))
+    copt = pycolmap.DatabaseCacheOptions()
+    copt.min_num_matches = cfg.mapper.min_pair_inliers
+    run.cache = pycolmap.DatabaseCache.create(run.db, copt)
+    resumed = False
+    if resume and (layout.sparse / "images.bin").is_file():
+        rec = pycolmap.Reconstruction(str(layout.sparse))
+        run.rec = rec
+        run.mapper = pycolmap.IncrementalMapper(run.cache)
+        run.mapper.begin_reconstruction(rec)
+        for v in run.all:
+            if rec.exists_image(v.image_id) and rec.image(v.image_id).has_pose:
+                v.status, v.reason = "registered", ""
+        resumed = True
+        run.report["resumed"] = run.report.get("resumed", 0) + 1
+    else:
+        t = time.time()
+        run.stage("bootstrap")
+        ok = _register_initial(run, stats)
+        run.timed("bootstrap", t)
+        if not ok:
+            _finalise_failures(run)
+            run.write_report(finished=True)
+            raise ReconstructError(run.report["bootstrap"]["reason"])
+        _bundle(run, None, "global bundle adjustment")
+        run.mapper.filter_points(_mapper_options(run))
+        run.checkpoint()
+    _incremental(run)
+    opts, tri = _mapper_options(run), _tri_options()
+    _global_refine(run, opts, tri)
+    _global_refine(run, opts, tri) if run.rec.num_reg_images() > 2 else None
+    _finalise_failures(run)
+    run.stage("write")
+    write_model_atomic(run.rec, layout.sparse)
+    _write_ply(run)
+    run.stage("done")
+    run.write_report(finished=True)
+    if observer is not None:
+        try:
+            observer.on_update(run.rec, run.report)
+            observer.on_finish(run.report)
+        except Exception as exc:
+            log.warning("viewer: %s", exc)
+    reg = sum(1 for v in run.views if v.status == "registered")
+    return ReconstructResult(layout.root, run.rec, run.report, reg, len(run.views))
+
+
+def _finalise_failures(run: _Run) -> None:
+    for v in run.views:
+        if v.status == "registered":
+            if run.rec is not None and not run.rec.image(v.image_id).has_pose:  # filtered out later
+                v.status, v.reason = "failed", "deregistered after bundle adjustment (too few good points)"
+            continue
+        if v.status == "failed":
+            continue
+        if run.mapper is None:
+            v.status, v.reason = "failed", "not reconstructed: " + run.report.get("bootstrap", {}).get("reason", "")
+        else:
+            v.status, v.reason = "failed", _failure_reason(run, v)
+
+
+def _config_dict(cfg: ReconstructConfig) -> dict:
+    out = {}
+    for f in dataclasses.fields(cfg):
+        val = getattr(cfg, f.name)
+        out[f.name] = dataclasses.asdict(val) if dataclasses.is_dataclass(val) else val
+    return out

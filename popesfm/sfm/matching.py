@@ -1,0 +1,80 @@
+"""Which pairs of views are matched, and matching them on object crops (cached on disk).
+
+Pairs: the prompt with every view, and each view with its ``k`` most similar views (cosine similarity of
+global descriptors of the object crops), so the number of matched pairs grows linearly with the views —
+never all pairs.  Matches are computed on the crops (object-centric: keypoints restricted to the object
+masks) and mapped back to full-image pixel coordinates (COLMAP convention).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..types import Matches
+from .views import View
+
+
+def select_pairs(num_views: int, descriptors: np.ndarray | None, k: int,
+                 prompt_index: int | None = None) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, over ``num_views`` items (the prompt included, at ``prompt_index``).
+
+    The prompt is paired with every view; each view with its ``k`` nearest views by descriptor cosine
+    similarity (or, without descriptors, its ``k`` neighbours in file order, for sequential captures).
+    """
+    pairs: set[tuple[int, int]] = set()
+    views = [i for i in range(num_views) if i != prompt_index]
+    if prompt_index is not None:
+        for v in views:
+            pairs.add((min(prompt_index, v), max(prompt_index, v)))
+    if len(views) < 2 or k <= 0:
+        return sorted(pairs)
+    if descriptors is not None:
+        D = np.asarray(descriptors, dtype=np.float64)[views]
+        D = D / np.maximum(np.linalg.norm(D, axis=1, keepdims=True), 1e-12)
+        S = D @ D.T
+        np.fill_diagonal(S, -np.inf)
+        for a, i in enumerate(views):
+            for b in np.argsort(-S[a])[: min(k, len(views) - 1)]:
+                j = views[int(b)]
+                pairs.add((min(i, j), max(i, j)))
+    else:
+        half = max(1, (k + 1) // 2)
+        for a, i in enumerate(views):
+            for d in range(1, half + 1):
+                for b in (a - d, a + d):
+                    if 0 <= b < len(views):
+                        j = views[b]
+                        pairs.add((min(i, j), max(i, j)))
+        # close the loop of an orbit: first and last views are often neighbours
+        if len(views) > 3:
+            pairs.add((min(views[0], views[-1]), max(views[0], views[-1])))
+    return sorted(pairs)
+
+
+def _cache_file(cache_dir: Path, a: View, b: View) -> Path:
+    return cache_dir / "matches" / f"{a.name}__{b.name}.npz"
+
+
+def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, object_centric: bool,
+                cache_dir: Path | None = None) -> Matches:
+    """Match two views on their object crops (cached); returns full-image pixel coordinates."""
+    path = _cache_file(cache_dir, a, b) if cache_dir is not None else None
+    if path is not None and path.is_file():
+        try:
+            d = np.load(path)
+            return Matches(d["kpts0"], d["kpts1"], d["confidence"])
+        except Exception:  # corrupt cache entry: recompute
+            pass
+    if object_centric:
+        ca, cb = a.crop(crop_size, enlarge), b.crop(crop_size, enlarge)
+        m = matcher.match(ca.image, cb.image, ca.mask, cb.mask)
+        m = Matches(ca.to_full(m.kpts0), cb.to_full(m.kpts1), m.confidence)
+    else:
+        m = matcher.match(a.load(), b.load())
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, kpts0=m.kpts0, kpts1=m.kpts1, confidence=m.confidence)
+        tmp.replace(path)
+    return m

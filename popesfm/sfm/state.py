@@ -1,0 +1,160 @@
+"""The output folder of a reconstruction: its layout, atomic writes, and reading it back.
+
+Layout of ``OUT/`` (everything a later command needs; see docs/formats.md)::
+
+    OUT/sparse/0/        pycolmap binary model (cameras / images / points3D / rigs / frames).
+                         Image names equal the input file names; the prompt is an image of its own,
+                         named ``report["prompt"]["name"]``.  World frame = the prompt camera's frame
+                         (the prompt's ``cam_from_world`` is the identity) unless stated otherwise.
+    OUT/report.json      run report: inputs, per-view status / reason / numbers, totals, seconds.
+    OUT/masks/NAME.png   object mask per image (uint8, 255 = object), same resolution as the image.
+    OUT/points.ply       coloured object point cloud.
+    OUT/cache/           per-view detections and matches (resume recomputes nothing).
+    OUT/log.txt          the run's log.
+
+``report.json`` schema (version 1)::
+
+    {"version": 1, "images_dir": "/abs/images", "prompt": {"name": "obj.png", "path": "/abs/obj.png"},
+     "views": [{"name": "000.png", "status": "registered" | "failed" | "pending",
+                "reason": "...", "num_inliers": 0, "seconds": {...}}, ...],
+     "totals": {"registered": 0, "views": 0, "points": 0, "mean_track_length": 0.0,
+                "mean_reprojection_error": 0.0, "seconds": 0.0},
+     "config": {...}, "finished": false}
+
+Poses in the model follow pycolmap: ``cam_from_world`` (Rigid3d, quaternion xyzw), OpenCV camera axes.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class OutputLayout:
+    root: Path
+
+    @property
+    def sparse(self) -> Path:
+        return self.root / "sparse" / "0"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report.json"
+
+    @property
+    def masks(self) -> Path:
+        return self.root / "masks"
+
+    @property
+    def ply(self) -> Path:
+        return self.root / "points.ply"
+
+    @property
+    def cache(self) -> Path:
+        return self.root / "cache"
+
+    @property
+    def log(self) -> Path:
+        return self.root / "log.txt"
+
+    def mask_path(self, image_name: str) -> Path:
+        """``masks/NAME`` for PNG inputs, ``masks/NAME.png`` otherwise (e.g. ``a.jpg`` -> ``masks/a.jpg.png``)."""
+        n = Path(image_name).name
+        return self.masks / (n if n.lower().endswith(".png") else n + ".png")
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def atomic_write_json(path: Path, obj: Any) -> None:
+    atomic_write_bytes(Path(path), json.dumps(obj, indent=2, default=_json_default).encode())
+
+
+def write_model_atomic(rec, sparse_dir: Path) -> None:
+    """Write a ``pycolmap.Reconstruction`` to ``sparse_dir`` so that a reader never sees a half-written model.
+
+    The model is written to a sibling temp folder, then swapped in with renames; the previous model survives
+    intact if writing fails (e.g. disk full).
+    """
+    sparse_dir = Path(sparse_dir)
+    sparse_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{sparse_dir.name}.", dir=sparse_dir.parent))
+    try:
+        rec.write(str(tmp))
+        for f in tmp.iterdir():  # fsync the files before the swap
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    old = None
+    if sparse_dir.exists():
+        old = sparse_dir.with_name(f".{sparse_dir.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(sparse_dir, old)
+    os.replace(tmp, sparse_dir)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def read_report(out_dir: Path) -> dict[str, Any]:
+    path = OutputLayout(Path(out_dir)).report
+    if not path.is_file():
+        raise FileNotFoundError(f"{out_dir} is not a popesfm output folder (no report.json)")
+    return json.loads(path.read_text())
+
+
+def load_output(out_dir: Path):
+    """Read ``OUT/`` back: returns ``(pycolmap.Reconstruction, report dict)``.
+
+    Raises ``FileNotFoundError`` with a one-line message when the folder is not a popesfm output.
+    """
+    import pycolmap
+
+    layout = OutputLayout(Path(out_dir))
+    report = read_report(out_dir)
+    sparse = layout.sparse
+    old = sparse.with_name(f".{sparse.name}.old")
+    if not (sparse / "images.bin").is_file() and (old / "images.bin").is_file():
+        sparse = old  # crashed in the middle of a swap: the previous model is intact
+    if not (sparse / "images.bin").is_file():
+        raise FileNotFoundError(f"{out_dir} has no model yet (no sparse/0/images.bin)")
+    rec = pycolmap.Reconstruction(str(sparse))
+    return rec, report

@@ -1,0 +1,257 @@
+"""GTSAM bundle adjustment (popesfm.geometry.bundle) and triangulation utilities (popesfm.geometry.triangulate)."""
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from popesfm.geometry.bundle import (
+    BundleConfig,
+    bundle_adjust,
+    covisible_images,
+    make_synthetic_problem,
+    pose3_from_rigid3d,
+    rigid3d_from_pose3,
+)
+from popesfm.geometry.triangulate import (
+    TriangulationOptions,
+    filter_points,
+    gather_observations,
+    mean_track_length,
+    observation_errors,
+    point_triangulation_angles,
+    reprojection_errors,
+    triangulate_and_add,
+    triangulate_views,
+)
+
+
+def _rot_err_deg(a: pycolmap.Rigid3d, b: pycolmap.Rigid3d) -> float:
+    return float(np.degrees(a.rotation.angle_to(b.rotation)))
+
+
+def _poses(rec):
+    return {i: np.asarray(rec.image(i).cam_from_world().matrix()).copy() for i in rec.reg_image_ids()}
+
+
+# ------------------------------------------------------------------------------------------ conventions
+
+
+@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "OPENCV", "PINHOLE"])
+def test_gtsam_projection_matches_pycolmap(model):
+    import gtsam
+
+    from popesfm.geometry.bundle import _fixed_calibration
+
+    prob = make_synthetic_problem(num_images=3, num_points=50, camera_model=model, distortion=-0.05, seed=3)
+    rec = prob.gt
+    img = rec.image(2)
+    pose = pose3_from_rigid3d(img.cam_from_world())
+    back = rigid3d_from_pose3(pose)
+    np.testing.assert_allclose(back.matrix(), img.cam_from_world().matrix(), atol=1e-12)
+    cal, _ = _fixed_calibration(rec.camera(1))
+    cam_cls = gtsam.PinholeCameraCal3DS2 if isinstance(cal, gtsam.Cal3DS2) else gtsam.PinholeCameraCal3_S2
+    cam = cam_cls(pose, cal)
+    for p2d in img.get_observation_points2D()[:20]:
+        xyz = rec.points3D[p2d.point3D_id].xyz
+        np.testing.assert_allclose(cam.project(xyz), img.project_point(xyz), atol=1e-9)
+
+
+# ------------------------------------------------------------------------------------------ global BA
+
+
+def test_global_ba_reaches_noise_level_recovers_poses_and_keeps_the_gauge():
+    prob = make_synthetic_problem(num_images=10, num_points=500, noise_px=0.5, outlier_fraction=0.03, seed=0)
+    rec = prob.rec
+    before = _poses(rec)
+    rep = bundle_adjust(rec, fixed_image_ids=[1])
+    assert rep.initial_rmse > 10 and rep.final_rmse < rep.initial_rmse
+    assert rep.num_images == 9 and rep.num_constant_images == 1 and rep.num_skipped == 0
+    assert rep.final_cost < 0.05 * rep.initial_cost
+
+    def inlier_rmse(r):
+        obs = gather_observations(r)
+        err, _ = observation_errors(r, obs)
+        out = np.array([(i, k) in prob.outliers for i, k in zip(obs.image_ids.tolist(), obs.point2D_idx.tolist())])
+        return float(np.sqrt(np.mean(err[~out] ** 2))), float(np.median(err[out])) if out.any() else 0.0
+
+    # the optimum reached from the ground-truth start is the best any BA can do on these observations
+    oracle = pycolmap.Reconstruction(prob.gt)
+    bundle_adjust(oracle, fixed_image_ids=[1])
+    ours, out_median = inlier_rmse(rec)
+    assert ours < 1.05 * inlier_rmse(oracle)[0]
+    assert out_median > 10  # the robust loss did not bend the model to the outliers
+    # filtering the outliers and adjusting again ends at the noise level (E|e|^2 = 2 sigma^2 minus fitted dof)
+    filter_points(rec, max_reproj_error=4.0, min_tri_angle_deg=1.0)
+    bundle_adjust(rec, fixed_image_ids=[1])
+    assert inlier_rmse(rec)[0] < np.sqrt(2) * prob.noise_px
+    # gauge: image 1 (the prompt, identity) is bit-identical; the scale is held by one point coordinate
+    np.testing.assert_array_equal(_poses(rec)[1], before[1])
+    assert "scale: point" in rep.gauge
+    # poses agree with ground truth up to the noise floor
+    for i in rec.reg_image_ids():
+        assert _rot_err_deg(rec.image(i).cam_from_world(), prob.gt.image(i).cam_from_world()) < 0.3
+    init_err = [_rot_err_deg(r, prob.gt.image(i).cam_from_world())
+                for i, r in ((i, pycolmap.Rigid3d(before[i])) for i in before)]
+    assert np.mean(init_err) > 0.5  # the start was genuinely off
+    # centres agree with GT up to the scale left free by the gauge (image 1 is at the origin in both)
+    c = np.array([rec.image(i).projection_center() for i in sorted(rec.reg_image_ids())])
+    g = np.array([prob.gt.image(i).projection_center() for i in sorted(rec.reg_image_ids())])
+    s = float(np.sum(c * g) / np.sum(c * c))
+    assert np.max(np.linalg.norm(s * c - g, axis=1)) < 0.02 * 4.0
+
+
+def test_default_gauge_fixes_the_lowest_image_and_intrinsics_stay_put():
+    prob = make_synthetic_problem(num_images=6, num_points=300, seed=4)
+    rec = prob.rec
+    before = _poses(rec)
+    params = np.asarray(rec.camera(1).params).copy()
+    rep = bundle_adjust(rec)
+    assert "constant poses [1]" in rep.gauge
+    np.testing.assert_array_equal(_poses(rec)[1], before[1])
+    np.testing.assert_array_equal(rec.camera(1).params, params)
+    assert rep.final_median < 1.5 * prob.noise_px
+
+
+# ------------------------------------------------------------------------------------------- local BA
+
+
+def test_local_ba_touches_only_the_given_images_and_their_points():
+    prob = make_synthetic_problem(num_images=10, num_points=500, outlier_fraction=0.0, seed=5)
+    rec = pycolmap.Reconstruction(prob.gt)  # exact everywhere ...
+    rng = np.random.default_rng(0)
+    for i in (5, 6):  # ... but the two views being refined
+        pose = rec.image(i).cam_from_world()
+        d = pycolmap.Rotation3d(np.radians(1.0) * rng.normal(size=3) / np.sqrt(3))
+        rec.frame(rec.image(i).frame_id).rig_from_world = pycolmap.Rigid3d(
+            d * pose.rotation, pose.translation + 0.1 * rng.normal(size=3))
+    before = _poses(rec)
+    pts_before = {p: rec.points3D[p].xyz.copy() for p in rec.points3D.keys()}
+    seen = {p.point3D_id for i in (5, 6) for p in rec.image(i).get_observation_points2D()}
+    nb = covisible_images(rec, 5)
+    assert 6 in nb and 5 not in nb
+    rep = bundle_adjust(rec, image_ids=[5, 6])
+    assert rep.num_images == 2 and rep.num_constant_images >= 2
+    assert "scale" not in rep.gauge  # two or more constant cameras fix the gauge by themselves
+    after = _poses(rec)
+    for i in before:
+        if i in (5, 6):
+            assert _rot_err_deg(rec.image(i).cam_from_world(), prob.gt.image(i).cam_from_world()) < 0.1
+        else:
+            np.testing.assert_array_equal(after[i], before[i])
+    for p, xyz in pts_before.items():
+        if p not in seen:
+            np.testing.assert_array_equal(rec.points3D[p].xyz, xyz)
+    assert any(not np.array_equal(rec.points3D[p].xyz, pts_before[p]) for p in seen)
+    assert rep.final_median < 1.5 * prob.noise_px
+
+
+def test_local_ba_with_a_point_subset_holds_the_other_points():
+    prob = make_synthetic_problem(num_images=6, num_points=300, outlier_fraction=0.0, seed=6)
+    rec = prob.rec
+    seen = sorted({p.point3D_id for p in rec.image(3).get_observation_points2D()})
+    var, const = seen[: len(seen) // 2], seen[len(seen) // 2:]
+    frozen = {p: rec.points3D[p].xyz.copy() for p in const}
+    rep = bundle_adjust(rec, image_ids=[3], point_ids=var)
+    assert rep.num_points == len(var) and rep.num_constant_points == len(const)
+    for p, xyz in frozen.items():
+        np.testing.assert_array_equal(rec.points3D[p].xyz, xyz)
+
+
+# ------------------------------------------------------------------------------------------ intrinsics
+
+
+@pytest.mark.parametrize("model", ["SIMPLE_RADIAL", "PINHOLE"])
+def test_refine_intrinsics_recovers_a_perturbed_focal_length(model):
+    prob = make_synthetic_problem(num_images=12, num_points=600, focal_error=0.03, camera_model=model, seed=1)
+    rec = prob.rec
+    f_true = np.asarray(prob.gt.camera(1).params)[list(prob.gt.camera(1).focal_length_idxs())]
+    rep = bundle_adjust(rec, fixed_image_ids=[1], config=BundleConfig(refine_focal_length=True))
+    f = np.asarray(rec.camera(1).params)[list(rec.camera(1).focal_length_idxs())]
+    assert np.all(np.abs(f / f_true - 1) < 0.003), (f, f_true)
+    # principal point and distortion were not refined
+    pp = list(rec.camera(1).principal_point_idxs())
+    np.testing.assert_array_equal(np.asarray(rec.camera(1).params)[pp], np.asarray(prob.gt.camera(1).params)[pp])
+    assert rep.final_median < 1.5 * prob.noise_px
+
+
+# ------------------------------------------------------------------------------------------ triangulation
+
+
+def _two_cams(baseline: float):
+    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=640, height=480, params=[600, 320, 240, -0.02], camera_id=1)
+    poses = [
+        pycolmap.Rigid3d(),
+        pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, -0.15, 0.0])), np.array([-baseline, 0.0, 0.0])),
+        pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.05, 0.15, 0.0])), np.array([baseline, 0.1, 0.0])),
+    ]
+    return cam, poses
+
+
+def _project(cam, pose, x):
+    m = pose.matrix()
+    return np.asarray(cam.img_from_cam((m[:, :3] @ x + m[:, 3])[None]))[0]
+
+
+def test_triangulate_views_checks_angle_error_and_outliers():
+    cam, poses = _two_cams(0.8)
+    x = np.array([0.2, -0.1, 5.0])
+    uv = np.array([_project(cam, p, x) for p in poses])
+    res = triangulate_views(uv, poses, [cam] * 3)
+    assert res.success and res.num_inliers == 3
+    np.testing.assert_allclose(res.xyz, x, atol=1e-6)
+    assert res.tri_angle_deg > 5
+    bad = uv.copy()
+    bad[2] += [25.0, -10.0]  # one corrupted view
+    res = triangulate_views(bad, poses, [cam] * 3, TriangulationOptions(max_reproj_error=2.0))
+    assert res.success and res.inlier_mask.tolist() == [True, True, False]
+    assert res.errors_px[2] > 10
+    cam_s, poses_s = _two_cams(0.02)  # tiny baseline
+    uv_s = np.array([_project(cam_s, p, x) for p in poses_s[:2]])
+    res = triangulate_views(uv_s, poses_s[:2], [cam_s] * 2, TriangulationOptions(min_tri_angle_deg=1.5))
+    assert not res.success and res.reason.startswith("triangulation: angle") and "< 1.5 deg" in res.reason
+    res = triangulate_views(uv[:1], poses[:1], [cam])
+    assert not res.success and res.reason == "triangulation: 1 view(s) < 2"
+
+
+def test_triangulate_and_add_filter_and_summaries():
+    prob = make_synthetic_problem(num_images=8, num_points=400, noise_px=0.3, outlier_fraction=0.05, seed=7)
+    rec = pycolmap.Reconstruction(prob.gt)
+    assert mean_track_length(rec) == pytest.approx(rec.compute_mean_track_length())
+    # mean over observations, against pycolmap's own projection
+    errs = [np.linalg.norm(rec.image(el.image_id).project_point(p.xyz)
+                           - rec.image(el.image_id).points2D[el.point2D_idx].xy)
+            for p in rec.points3D.values() for el in p.track.elements]
+    assert reprojection_errors(rec) == pytest.approx(float(np.mean(errs)), rel=1e-9)
+    # re-triangulate one track from scratch
+    pid = max(rec.points3D.keys(), key=lambda p: rec.points3D[p].track.length())
+    elements = [(el.image_id, el.point2D_idx) for el in rec.points3D[pid].track.elements]
+    xyz = rec.points3D[pid].xyz.copy()
+    rec.delete_point3D(pid)
+    new_pid, res = triangulate_and_add(rec, elements)
+    assert new_pid is not None and res.success
+    assert np.linalg.norm(rec.points3D[new_pid].xyz - xyz) < 0.02
+    assert rec.points3D[new_pid].track.length() == res.num_inliers >= len(elements) - 1
+    again, res2 = triangulate_and_add(rec, elements)  # those 2-D points now have a 3-D point
+    assert again is None and "usable" in res2.reason or res2.num_inliers < 2
+    # filtering removes the outlier observations (15-40 px off) and keeps the good ones
+    n_obs = rec.compute_num_observations()
+    removed = filter_points(rec, max_reproj_error=4.0, min_tri_angle_deg=1.0)
+    assert removed == n_obs - rec.compute_num_observations()
+    n_out = len(prob.outliers)
+    assert 0.8 * n_out <= removed <= n_out + 0.1 * n_obs
+    obs = gather_observations(rec)
+    err, _ = observation_errors(rec, obs)
+    assert err.max() <= 4.0
+    # low-angle points go: push a point far along the ray of its first camera (tiny angle, still in front)
+    for far in list(rec.points3D.keys()):
+        el = rec.points3D[far].track.elements[0]
+        c = rec.image(el.image_id).projection_center()
+        old = rec.points3D[far].xyz.copy()
+        rec.points3D[far].xyz = c + 1e4 * (old - c)
+        if observation_errors(rec, gather_observations(rec, [far]))[1].min() > 0:
+            break
+        rec.points3D[far].xyz = old
+    assert point_triangulation_angles(rec, [far])[far] < 0.02
+    filter_points(rec, max_reproj_error=1e9, min_tri_angle_deg=1.0)
+    assert not rec.exists_point3D(far)

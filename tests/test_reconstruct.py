@@ -1,0 +1,164 @@
+"""End-to-end incremental reconstruction on a small synthetic scene with exact ground truth.
+
+Fast tests use the GT masks (``--masks``) and the SIFT matcher so they exercise the mapper itself (pairs,
+quantised tracks, POPE bootstrap, PnP, GTSAM BA, checkpoints, resume) in well under a minute; the default
+models and the detector run in the ``slow`` test.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from popesfm.eval.reconstruction import evaluate_poses, poses_of
+from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+from popesfm.sfm.state import load_output
+from popesfm.synthetic import SceneConfig, generate_scene, load_gt
+
+
+def _kstr(K) -> str:
+    K = np.asarray(K, float)
+    return f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    generate_scene(root, SceneConfig(views=8, seed=1, elevation_deg=(20, 45)))
+    gt = load_gt(root)
+    masks = root / "masks"
+    masks.mkdir()
+    for im in gt["images"]:
+        shutil.copy(root / im["mask"], masks / im["name"])
+    return root, gt
+
+
+def _fast_config() -> ReconstructConfig:
+    cfg = ReconstructConfig()
+    cfg.models.matcher = "sift"
+    cfg.mapper.num_neighbors = 3
+    cfg.mapper.crop_size = 512
+    return cfg
+
+
+def _gt_poses(gt):
+    return {im["name"]: (np.asarray(im["R"]), np.asarray(im["t"])) for im in gt["images"]}
+
+
+def _run(scene, out, cfg=None, **kw):
+    root, gt = scene
+    return reconstruct(root / "images", root / "prompt.png", out, cfg or _fast_config(),
+                       intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]),
+                       masks=root / "masks", **kw)
+
+
+@pytest.fixture(scope="module")
+def full_run(scene, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out") / "run"
+    return _run(scene, out)
+
+
+def test_all_views_registered_accurately(scene, full_run):
+    _, gt = scene
+    res = full_run
+    assert res.num_registered == len(gt["images"])
+    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
+    assert ev["registered"] == len(gt["images"])
+    assert ev["rot_err_aligned_max"] < 2.0, ev["rot_err_aligned"]
+    assert ev["RRA@5"] >= 0.95
+
+
+def test_outputs_and_report(scene, full_run):
+    _, gt = scene
+    out = full_run.out_dir
+    rec, report = load_output(out)
+    names = {im.name for im in rec.images.values() if im.has_pose}
+    assert {im["name"] for im in gt["images"]} <= names
+    assert report["prompt"]["name"] in names
+    prompt_img = next(im for im in rec.images.values() if im.name == report["prompt"]["name"])
+    T = prompt_img.cam_from_world()
+    assert np.allclose(T.rotation.matrix(), np.eye(3), atol=1e-9) and np.allclose(T.translation, 0, atol=1e-9)
+    assert report["finished"] is True
+    assert report["totals"]["registered"] == len(gt["images"])
+    assert all(v["status"] == "registered" for v in report["views"])
+    assert (out / "points.ply").stat().st_size > 1000
+    assert len(list((out / "masks").glob("*.png"))) == len(gt["images"]) + 1
+    # semi-dense tracks span more than two views
+    assert report["totals"]["mean_track_length"] > 2.0
+    assert report["totals"]["mean_reprojection_error"] < 1.5
+    # bundle adjustment lowered the reprojection error
+    bas = report["bundle"]
+    assert bas and all(b["final_rmse"] <= b["initial_rmse"] + 1e-9 for b in bas)
+    assert any(b["final_rmse"] < b["initial_rmse"] for b in bas)
+
+
+def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, monkeypatch):
+    _, gt = scene
+    out = tmp_path / "run"
+    # Interrupt (as Ctrl-C would) right after the third checkpoint.
+    import popesfm.sfm.mapper as mapper_mod
+
+    calls = {"n": 0}
+    orig = mapper_mod._Run.checkpoint
+
+    def checkpoint(self):
+        orig(self)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(mapper_mod._Run, "checkpoint", checkpoint)
+    with pytest.raises(KeyboardInterrupt):
+        _run(scene, out)
+    monkeypatch.setattr(mapper_mod._Run, "checkpoint", orig)
+    rec, report = load_output(out)  # a valid output folder after the interruption
+    assert report["finished"] is False
+    done_before = report["totals"]["registered"]
+    assert 1 <= done_before < len(gt["images"])
+    with pytest.raises(ReconstructError):  # refuses to reuse the folder silently
+        _run(scene, out)
+    res = _run(scene, out, resume=True)
+    assert res.report["resumed"] == 1
+    assert res.num_registered == full_run.num_registered
+    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
+    assert ev["rot_err_aligned_max"] < 2.0
+    # nothing was recomputed: matches are cached
+    assert len(list((out / "cache" / "matches").glob("*.npz"))) == res.report["pairs"]
+
+
+def test_view_without_the_object_gets_a_reason(scene, tmp_path):
+    root, gt = scene
+    images = tmp_path / "images"
+    masks = tmp_path / "masks"
+    shutil.copytree(root / "images", images)
+    shutil.copytree(root / "masks", masks)
+    # a view of the ground only: no object, an empty mask
+    rgb = np.asarray(__import__("PIL.Image", fromlist=["Image"]).open(images / "000.png"))
+    empty = np.zeros(rgb.shape[:2], np.uint8)
+    import cv2
+
+    cv2.imwrite(str(images / "999.png"), np.ascontiguousarray(rgb[::-1, ::-1, ::-1]))
+    cv2.imwrite(str(masks / "999.png"), empty)
+    res = reconstruct(images, root / "prompt.png", tmp_path / "out", _fast_config(),
+                      intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]),
+                      masks=masks)
+    entry = next(v for v in res.report["views"] if v["name"] == "999.png")
+    assert entry["status"] == "failed"
+    assert "empty" in entry["reason"]
+    assert res.num_registered == len(gt["images"])
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert any(v["name"] == "999.png" and v["reason"] for v in report["views"])
+
+
+@pytest.mark.slow
+def test_default_models_with_detection(scene, tmp_path):
+    """The product path: default offline models, the detector finds the object (no masks given)."""
+    root, gt = scene
+    res = reconstruct(root / "images", root / "prompt.png", tmp_path / "out", ReconstructConfig(),
+                      intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]))
+    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
+    assert ev["registered"] >= len(gt["images"]) - 1
+    assert ev["rot_err_aligned_median"] < 2.0
