@@ -14,7 +14,7 @@ Matchers (``bench_matchers``):
   restricted to the object's CAD silhouette rendered at the GT pose (the objects moved during the recording,
   so background matches carry the wrong motion; ``--no-masks`` matches the whole crops). Relative
   pose from the essential matrix (``cv2.findEssentialMat`` on normalised coordinates of the crops'
-  intrinsics, RANSAC, 1 crop px; fewer than 8 matches = failure = 90 deg). Reported: median rotation error
+  intrinsics, RANSAC, 1 px of the original image; fewer than 8 matches = failure = 90 deg). Reported: median rotation error
   (smallest over the object's symmetries), Acc@15 / Acc@30 (fraction of pairs within 15 / 30 deg), beside the
   trivial baseline R = identity on the same pairs.
 
@@ -148,13 +148,17 @@ def lmo_crop_pairs(root: Path, n: int):
     return data, out
 
 
-def essential_pose(m, K0: np.ndarray, K1: np.ndarray, thr_px: float = 1.0):
-    """(R, t) with ``X_1 = R X_0 + t`` from matches (COLMAP pixels of crops with intrinsics K0, K1), or None."""
+def essential_pose(m, K0: np.ndarray, K1: np.ndarray, thr_px: float = 1.0, scales=(1.0, 1.0)):
+    """(R, t) with ``X_1 = R X_0 + t`` from matches (COLMAP pixels of crops with intrinsics K0, K1), or None.
+
+    ``thr_px`` is the RANSAC threshold in pixels of the *original* images (``scales`` = crop px per original
+    px of each crop): an upscaled crop does not localise better than its source image.
+    """
     if len(m) < 8:
         return None
     x0 = (np.c_[m.kpts0, np.ones(len(m))] @ np.linalg.inv(K0).T)[:, :2]
     x1 = (np.c_[m.kpts1, np.ones(len(m))] @ np.linalg.inv(K1).T)[:, :2]
-    f = 0.25 * (K0[0, 0] + K0[1, 1] + K1[0, 0] + K1[1, 1])
+    f = 0.25 * (K0[0, 0] / scales[0] + K0[1, 1] / scales[0] + K1[0, 0] / scales[1] + K1[1, 1] / scales[1])
     E, inl = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=thr_px / f)
     if E is None or E.shape != (3, 3):
         return None
@@ -216,7 +220,12 @@ def bench_matchers(args) -> str:
             m = matcher.match(prompt.image, target.image, *masks)
             tl.append(time.perf_counter() - t0)
             nml.append(len(m))
-            pose = essential_pose(m, prompt.K, target.K)
+            pose = essential_pose(m, prompt.K, target.K, args.ransac_px,
+                                  (float(np.mean(prompt.scale)), float(np.mean(target.scale))))
+            if args.save_matches:
+                args.save_matches.mkdir(parents=True, exist_ok=True)
+                np.savez(args.save_matches / f"{name}_{p.id}.npz", kpts0=m.kpts0, kpts1=m.kpts1,
+                         confidence=m.confidence, K0=prompt.K, K1=target.K, s0=prompt.scale, s1=target.scale)
             errs.append(L.symmetric_rotation_error(lmo_data, p, None if pose is None else pose[0]))
         if lmo:
             e = np.asarray(errs)
@@ -279,6 +288,9 @@ def main(argv=None) -> int:
     ap.add_argument("--synthetic-pairs", type=int, default=8)
     ap.add_argument("--lmo-pairs", type=int, default=16)
     ap.add_argument("--lmo", type=Path, default=DEFAULT_LMO, help="../shared/data/lmo")
+    ap.add_argument("--ransac-px", type=float, default=1.0,
+                    help="LM-O essential-matrix RANSAC threshold in original-image pixels")
+    ap.add_argument("--save-matches", type=Path, default=None, help="save the LM-O matches here (npz)")
     ap.add_argument("--no-masks", action="store_true", help="LM-O: match whole crops (default: object masks)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=None, help="write the markdown here")

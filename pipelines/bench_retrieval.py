@@ -42,10 +42,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", type=int, default=30, help="size of the frame pool")
-    ap.add_argument("--prompts", type=int, default=4, help="prompt frames per object")
-    ap.add_argument("--targets", type=int, default=5, help="target frames per object")
+    ap.add_argument("--frames", type=int, default=16, help="size of the frame pool")
+    ap.add_argument("--prompts", type=int, default=3, help="prompt frames per object")
+    ap.add_argument("--targets", type=int, default=4, help="target frames per object")
     ap.add_argument("--distractors", type=int, default=8, help="background proposals per target frame")
+    ap.add_argument("--grid", type=int, default=6, help="points per side of the distractor proposals")
     ap.add_argument("--sam-scales", default="128,640", help="sam-pool: longest side of the pasted prompt crop")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -70,7 +71,8 @@ def main(argv=None) -> int:
     frames = sorted({a for a, _ in prompt_keys} | set(target_frames))
     print(f"{len(pairs)} pairs, {len(prompt_keys)} prompts, {len(target_frames)} target frames", flush=True)
 
-    seg = build_segmenter("mobilesam", params=SegmenterParams(input_long_side=640, points_per_side=8))
+    seg = build_segmenter("mobilesam", params=SegmenterParams(input_long_side=640, points_per_side=args.grid,
+                                                              embedding_cache=2))
     dparams = DescriptorParams()
     color = ColorTextureDescriptor(dparams)
     colour_only = ColorTextureDescriptor(DescriptorParams(texture_weight=0.0), name="hsv")
@@ -122,10 +124,13 @@ def main(argv=None) -> int:
                 pd[name + "/masked"] = desc.embed([crop], [cmask])[0]
                 pd[name + "/box"] = desc.embed([crop])[0]
             for s, sd in sams.items():
+                # what sd.embed([crop], [mask]) does, pooling the masked and the unmasked crop from one pass
                 t0 = time.perf_counter()
-                pd[f"sam-pool@{s}/masked"] = sd.embed([crop], [cmask])[0]
+                canvas, cm = sd._canvas(crop, cmask)
+                _, whole = sd._canvas(crop, None)
+                pm, pb = sd.embed_regions(canvas, [cm, whole])
                 times[f"sam-pool (prompt crop, 1 encoder pass, {s} px)"].append(time.perf_counter() - t0)
-                pd[f"sam-pool@{s}/box"] = sd.embed([crop])[0]
+                pd[f"sam-pool@{s}/masked"], pd[f"sam-pool@{s}/box"] = pm, pb
             prompt[(f, obj)] = pd
         print(f"  frame {f} done ({time.perf_counter() - t_start:.0f} s)", flush=True)
 

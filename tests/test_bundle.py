@@ -255,3 +255,20 @@ def test_triangulate_and_add_filter_and_summaries():
     assert point_triangulation_angles(rec, [far])[far] < 0.02
     filter_points(rec, max_reproj_error=1e9, min_tri_angle_deg=1.0)
     assert not rec.exists_point3D(far)
+
+
+def test_unsupported_camera_model_and_weak_images_are_reported():
+    prob = make_synthetic_problem(num_images=5, num_points=200, seed=8)
+    rec = prob.rec
+    rec.camera(1).model = pycolmap.CameraModelId.SIMPLE_RADIAL_FISHEYE  # same parameter count, other model
+    with pytest.raises(ValueError, match="SIMPLE_RADIAL_FISHEYE is not supported"):
+        bundle_adjust(rec)
+    rec = prob.gt
+    # strip image 4 down to two observations: its pose cannot be determined, so it is held constant
+    for idx in list(rec.image(4).get_observation_point2D_idxs())[2:]:
+        rec.delete_observation(4, idx)
+    assert rec.image(4).num_points3D == 2
+    before = _poses(rec)[4]
+    rep = bundle_adjust(rec, fixed_image_ids=[1])
+    assert any("images [4] held constant" in n for n in rep.notes)
+    np.testing.assert_array_equal(_poses(rec)[4], before)

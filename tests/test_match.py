@@ -301,9 +301,11 @@ def test_models_cli_reports_missing_and_explicit(no_weights):
     by = {r["name"]: r for r in json.loads(res.output)["backends"] if r["kind"] == "matcher"}
     assert not by["xfeat"]["available"] and "xfeat.pt" in by["xfeat"]["source"]
     (no_weights / "loftr_outdoor.ckpt").write_bytes(b"x")
-    f = no_weights.parent / "my_lg.pth"
+    f, g = no_weights.parent / "my_xfeat.pt", no_weights.parent / "my_lighterglue.pt"
     f.write_bytes(b"x")
-    res = CliRunner().invoke(main, ["models", "--json", "--weights", f"xfeat={f}"])
+    g.write_bytes(b"x")
+    res = CliRunner().invoke(main, ["models", "--json", "--weights", f"xfeat={f}",
+                                    "--weights", f"xfeat/lighterglue={g}"])
     by = {r["name"]: r for r in json.loads(res.output)["backends"] if r["kind"] == "matcher"}
     assert by["loftr"]["available"] and by["loftr"]["source"] == "POPESFM_WEIGHTS_DIR"
     assert by["xfeat"]["available"] and by["xfeat"]["source"] == "explicit path"

@@ -44,8 +44,22 @@ def test_search_order(clean):
     W.set_explicit({KEY: str(x)})
     assert W.locate(KEY) == ("explicit path", x)  # 1. beats everything
     assert W.resolve(KEY) == x
-    W.set_explicit({"lightglue-disk": str(x)})  # the model name works as a key too
-    assert W.locate(KEY)[0] == "explicit path"
+    W.set_explicit({"sam": str(x)})  # the model name works as a key for a single-file model
+    assert W.locate("sam-vit_h") == ("explicit path", x)
+
+
+def test_model_name_of_a_multi_file_model(clean):
+    """``--weights lightglue-disk=PATH`` must not feed one file to both DISK and LightGlue."""
+    _, _, tmp = clean
+    disk = _touch(tmp / "w" / FILE)
+    W.set_explicit({"lightglue-disk": str(disk)})
+    assert W.locate(KEY) == ("explicit path", disk)  # the file name says which part it is
+    assert W.locate("lightglue-disk/lightglue")[0].startswith("package")  # the other part is untouched
+    other = _touch(tmp / "w" / "renamed.pth")
+    W.set_explicit({"lightglue-disk": str(other)})
+    assert W.locate(KEY)[0].startswith("package")
+    W.set_explicit({KEY: str(other)})  # a registry key always takes the file
+    assert W.locate(KEY) == ("explicit path", other)
 
 
 def test_explicit_path_that_does_not_exist_is_an_error(clean):

@@ -96,7 +96,7 @@ class BundleConfig:
     refine_principal_point: bool = False
     refine_extra_params: bool = False
     refine_points: bool = True
-    min_track_length: int = 2  # points with fewer observations inside the problem are held constant
+    min_track_length: int = 2  # points with fewer usable observations in the problem are held constant (>= 2)
     gauge_sigma: float = 1e-7
     verbose: bool = False
 
@@ -322,25 +322,30 @@ def bundle_adjust(
         obs.image_ids, np.fromiter(var_imgs, dtype=np.int64, count=len(var_imgs))
     )
     obs = Observations(obs.point3D_ids[keep], obs.image_ids[keep], obs.point2D_idx[keep], obs.xy[keep])
+    err0, depth0 = observation_errors(rec, obs)
+    use = depth0 > 0  # observations behind their camera are left out (filter_points removes them)
+    num_skipped = int(np.count_nonzero(~use))
+    rmse0, med0 = _rmse_median(err0[use])
     if not cfg.refine_points:
         const_pts |= var_pts
         var_pts = set()
-    elif cfg.min_track_length > 1 and len(obs):
-        pid_u, cnt = np.unique(obs.point3D_ids, return_counts=True)
-        short = {int(p) for p, c in zip(pid_u.tolist(), cnt.tolist()) if c < cfg.min_track_length}
-        moved = short & var_pts
-        var_pts -= moved
-        const_pts |= moved
+    else:  # a point needs two rays to be determined: shorter tracks are held constant
+        pid_u, cnt = np.unique(obs.point3D_ids[use], return_counts=True)
+        n_used = dict(zip(pid_u.tolist(), cnt.tolist()))
+        short = {p for p in var_pts if n_used.get(p, 0) < max(2, cfg.min_track_length)}
+        var_pts -= short
+        const_pts |= short
+    img_u, cnt = np.unique(obs.image_ids[use], return_counts=True)
+    n_img_obs = dict(zip(img_u.tolist(), cnt.tolist()))
+    weak = {i for i in var_imgs if n_img_obs.get(i, 0) < 3}  # a pose needs >= 3 points
+    if weak:
+        notes.append(f"images {sorted(weak)} held constant: fewer than 3 observations in the problem")
+        var_imgs -= weak
 
-    problem_imgs = {int(i) for i in np.unique(obs.image_ids)} | var_imgs
+    problem_imgs = {int(i) for i in img_u} | var_imgs
     const_imgs = (problem_imgs - var_imgs) | (fixed & problem_imgs)
     for iid in problem_imgs:
         _trivial_frame_check(rec, iid)
-
-    err0, depth0 = observation_errors(rec, obs)
-    use = depth0 > 0
-    num_skipped = int(np.count_nonzero(~use))
-    rmse0, med0 = _rmse_median(err0[use])
 
     def _report(**kw) -> BundleReport:
         base = dict(initial_rmse=rmse0, final_rmse=rmse0, initial_median=med0, final_median=med0, iterations=0,

@@ -140,12 +140,17 @@ def candidates(key: str) -> list[tuple[str, Path]]:
     """Every place ``key`` is looked for, in order, as (source, path); paths may not exist."""
     spec = REGISTRY[key]
     out: list[tuple[str, Path]] = []
+    names = (spec.filename,) + tuple(spec.aliases)
+    # A model name (``--weights xfeat=...``) stands for a key without a "/part" suffix (the main file, or a
+    # variant such as sam-vit_h); for a part ("lightglue-disk/lightglue") only when the given file carries that
+    # part's file name: one path must not feed two different networks of a backend.
     for k in (key, spec.model):
         if k in _explicit:
-            out.append(("explicit path", Path(_explicit[k]).expanduser()))
-            break
+            p = Path(_explicit[k]).expanduser()
+            if k == key or "/" not in key or p.name in names:
+                out.append(("explicit path", p))
+                break
     env = os.environ.get("POPESFM_WEIGHTS_DIR")
-    names = (spec.filename,) + tuple(spec.aliases)
     if env:
         out += [("POPESFM_WEIGHTS_DIR", Path(env) / n) for n in names]
     out += [("torch cache", _torch_cache_dir() / n) for n in names]

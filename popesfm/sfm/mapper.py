@@ -507,23 +507,27 @@ def _register_initial(run: _Run, pair_stats) -> bool:
             angle = float(np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1)))))
         entry.update({"points": int(npts), "median_tri_angle": round(angle, 2)})
         tried.append(entry)
-        score = npts * min(angle, 10.0)
-        if npts >= mc.init_min_points and angle >= mc.init_min_tri_angle and (best is None or score > best[0]):
-            if best is not None:
-                best[2].end_reconstruction(True)
-            best = (score, rec, mapper, v)
-        else:
+        score = npts * min(angle, 10.0)  # many points, seen under a useful angle
+        if npts < mc.init_min_points or angle < mc.init_min_tri_angle:
             mapper.end_reconstruction(True)
             entry["status"] = "rejected"
             entry["reason"] = (f"{npts} points < {mc.init_min_points}" if npts < mc.init_min_points else
                                f"median triangulation angle {angle:.2f} deg < {mc.init_min_tri_angle}")
+        elif best is None or score > best[0]:
+            if best is not None:
+                best[2].end_reconstruction(True)
+                best[4]["status"] = "ok, not the best"
+            best = (score, rec, mapper, v, entry)
+        else:
+            mapper.end_reconstruction(True)
+            entry["status"] = "ok, not the best"
     run.report["bootstrap"] = {"tried": tried}
     if best is None:
         run.report["bootstrap"]["status"] = "failed"
         run.report["bootstrap"]["reason"] = "no bootstrap pair with the prompt: " + "; ".join(
             f"{e['view']}: {e['reason']}" for e in tried)
         return False
-    _, run.rec, run.mapper, v = best
+    _, run.rec, run.mapper, v, _ = best
     run.report["bootstrap"].update({"status": "ok", "view": v.name})
     prompt.status = "registered"
     v.status, v.reason = "registered", ""
