@@ -14,9 +14,10 @@ Matchers (``bench_matchers``):
   restricted to the object's CAD silhouette rendered at the GT pose (the objects moved during the recording,
   so background matches carry the wrong motion; ``--no-masks`` matches the whole crops). Relative
   pose from the essential matrix (``cv2.findEssentialMat`` on normalised coordinates of the crops'
-  intrinsics, RANSAC, 1 px of the original image; fewer than 8 matches = failure = 90 deg). Reported: median rotation error
-  (smallest over the object's symmetries), Acc@15 / Acc@30 (fraction of pairs within 15 / 30 deg), beside the
-  trivial baseline R = identity on the same pairs.
+  intrinsics, RANSAC, 1 px of the original image; fewer than 8 matches = failure = 90 deg). Reported: matches
+  per pair, epipolar precision (fraction of matches within 3 original-image px of the GT epipolar lines,
+  symmetric distance), median rotation error (smallest over the object's symmetries), Acc@15 / Acc@30
+  (fraction of pairs within 15 / 30 deg), beside the trivial baseline R = identity on the same pairs.
 
 Pose convention: ``X_b = R X_a + t`` (camera a = prompt, camera b = target, OpenCV axes).
 
@@ -123,7 +124,7 @@ def object_silhouette(root: Path, obj_id: int, K: np.ndarray, R: np.ndarray, t: 
     return mask.astype(bool)
 
 
-def lmo_crop_pairs(root: Path, n: int):
+def lmo_crop_pairs(root: Path, n: int, protocol: str = "paper"):
     """``n`` pairs of the POPE "paper" protocol, spread over objects and rotation bins: (pair, prompt, target).
 
     Prompt and target are :class:`popesfm.types.Crop` with the object's CAD silhouette as ``mask``.
@@ -133,7 +134,7 @@ def lmo_crop_pairs(root: Path, n: int):
     from popesfm.io import load_image
 
     data = L.load_lmo(root)
-    pairs = L.make_pairs(data, protocol="paper", pairs_per_bin=1, seed=0)
+    pairs = L.make_pairs(data, protocol=protocol, pairs_per_bin=1, seed=0)
     if n < len(pairs):
         pairs = [pairs[int(i)] for i in np.linspace(0, len(pairs) - 1, n).round()]
     out = []
@@ -159,11 +160,25 @@ def essential_pose(m, K0: np.ndarray, K1: np.ndarray, thr_px: float = 1.0, scale
     x0 = (np.c_[m.kpts0, np.ones(len(m))] @ np.linalg.inv(K0).T)[:, :2]
     x1 = (np.c_[m.kpts1, np.ones(len(m))] @ np.linalg.inv(K1).T)[:, :2]
     f = 0.25 * (K0[0, 0] / scales[0] + K0[1, 1] / scales[0] + K1[0, 0] / scales[1] + K1[1, 1] / scales[1])
+    cv2.setRNGSeed(0)  # reproducible RANSAC
     E, inl = cv2.findEssentialMat(x0, x1, np.eye(3), method=cv2.RANSAC, prob=0.9999, threshold=thr_px / f)
     if E is None or E.shape != (3, 3):
         return None
     _, R, t, _ = cv2.recoverPose(E, x0, x1, np.eye(3), mask=inl)
     return R, t.ravel()
+
+
+def epipolar_errors(m, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray, scales=(1.0, 1.0)):
+    """Symmetric distance of each match to the GT epipolar lines (``X_1 = R X_0 + t``), in original-image px."""
+    if len(m) == 0:
+        return np.zeros(0)
+    tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+    F = np.linalg.inv(K1).T @ tx @ R @ np.linalg.inv(K0)
+    p0, p1 = np.c_[m.kpts0, np.ones(len(m))], np.c_[m.kpts1, np.ones(len(m))]
+    l1, l0 = p0 @ F.T, p1 @ F  # line in image 1 of each p0, line in image 0 of each p1
+    d1 = np.abs(np.sum(l1 * p1, 1)) / np.linalg.norm(l1[:, :2], axis=1) / scales[1]
+    d0 = np.abs(np.sum(l0 * p0, 1)) / np.linalg.norm(l0[:, :2], axis=1) / scales[0]
+    return 0.5 * (d0 + d1)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -173,17 +188,35 @@ def bench_matchers(args) -> str:
     from popesfm.config import ModelConfig
     from popesfm.models import match as M
     from popesfm.models.weights import MissingWeightsError
+    from popesfm.types import Matches
 
     names = args.backends.split(",") if args.backends else list(M.BACKENDS)
     cfg = ModelConfig(device=args.device)
     syn = synthetic_pairs(max(1, args.synthetic_pairs), seed=args.seed)
     lmo_data, lmo = (None, [])
     if args.lmo_pairs > 0 and Path(args.lmo).is_dir():
-        lmo_data, lmo = lmo_crop_pairs(Path(args.lmo), args.lmo_pairs)
+        lmo_data, lmo = lmo_crop_pairs(Path(args.lmo), args.lmo_pairs, args.protocol)
     import lmo_pairs as L
 
     ident_syn = [corner_error(np.eye(3), H, 640, 480) for _, _, H in syn[:args.synthetic_pairs]]
     ident_lmo = [L.symmetric_rotation_error(lmo_data, p, np.eye(3)) for p, _, _ in lmo]
+    # chance level of the precisions: random point pairs (inside the masks on LM-O)
+    rng = np.random.default_rng(args.seed)
+    rand_syn = [float(np.mean(np.linalg.norm(apply_h(H, rng.uniform([0, 0], [640, 480], (2000, 2)))
+                                             - rng.uniform([0, 0], [640, 480], (2000, 2)), axis=1) < 3))
+                for _, _, H in syn[:args.synthetic_pairs]]
+    rand_lmo = []
+    for p, prompt, target in lmo:
+        pts = []
+        for c in (prompt, target):
+            valid = c.mask if (c.mask is not None and not args.no_masks) else np.ones(c.image.shape[:2], bool)
+            ys, xs = np.nonzero(valid)
+            i = rng.integers(0, len(xs), 2000)
+            pts.append(np.c_[xs[i], ys[i]] + rng.uniform(0, 1, (2000, 2)))
+        rm = Matches(pts[0], pts[1], np.ones(2000))
+        ep = epipolar_errors(rm, prompt.K, target.K, p.R_gt, p.t_gt,
+                             (float(np.mean(prompt.scale)), float(np.mean(target.scale))))
+        rand_lmo.append(float(np.mean(ep < 3.0)))
     rows = []
     for name in names:
         row = {"name": name}
@@ -203,7 +236,7 @@ def bench_matchers(args) -> str:
             t0 = time.perf_counter()
             matcher.match(img0, img1)
             times.append(time.perf_counter() - t0)
-        row["s_per_call"] = float(np.median(times))
+        row["s_per_call"] = float(np.median(times)) if times else float("nan")
         nm, prec, cerr = [], [], []
         for img0, img1, H in syn[:args.synthetic_pairs]:
             m = matcher.match(img0, img1)
@@ -213,15 +246,18 @@ def bench_matchers(args) -> str:
             cerr.append(corner_error(fit_homography(m), H, 640, 480))
         row.update(syn_matches=np.mean(nm) if nm else np.nan, syn_prec=np.mean(prec) if prec else np.nan,
                    syn_cerr=np.median(cerr) if cerr else np.nan)
-        errs, nml, tl = [], [], []
+        errs, nml, tl, eprec, ncorrect = [], [], [], [], []
         for p, prompt, target in lmo:
             t0 = time.perf_counter()
             masks = (None, None) if args.no_masks else (prompt.mask, target.mask)
             m = matcher.match(prompt.image, target.image, *masks)
             tl.append(time.perf_counter() - t0)
             nml.append(len(m))
-            pose = essential_pose(m, prompt.K, target.K, args.ransac_px,
-                                  (float(np.mean(prompt.scale)), float(np.mean(target.scale))))
+            sc = (float(np.mean(prompt.scale)), float(np.mean(target.scale)))
+            ep = epipolar_errors(m, prompt.K, target.K, p.R_gt, p.t_gt, sc)
+            eprec.append(float(np.mean(ep < 3.0)) if len(ep) else 0.0)
+            ncorrect.append(int(np.sum(ep < 3.0)))
+            pose = essential_pose(m, prompt.K, target.K, args.ransac_px, sc)
             if args.save_matches:
                 args.save_matches.mkdir(parents=True, exist_ok=True)
                 np.savez(args.save_matches / f"{name}_{p.id}.npz", kpts0=m.kpts0, kpts1=m.kpts1,
@@ -230,14 +266,17 @@ def bench_matchers(args) -> str:
         if lmo:
             e = np.asarray(errs)
             row.update(lmo_med=float(np.median(e)), lmo_acc15=float(np.mean(e < 15)), lmo_acc30=float(np.mean(e < 30)),
-                       lmo_matches=float(np.mean(nml)), lmo_s=float(np.median(tl)))
+                       lmo_matches=float(np.mean(nml)), lmo_s=float(np.median(tl)), lmo_eprec=float(np.mean(eprec)),
+                       lmo_correct=float(np.median(ncorrect)), per_pair_prec=np.asarray(eprec),
+                       per_pair_correct=np.asarray(ncorrect))
         rows.append(row)
         print(f"{name}: {row}", flush=True)
 
     lines = [
         f"| backend | s / call 640x480 | load s | synthetic: matches | precision @3px | H corner err (px) "
-        f"| LM-O: median rot err (deg) | Acc@15 | Acc@30 | matches | s / pair |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        f"| LM-O: matches | epipolar precision @3px | correct matches (median) | median rot err (deg) | Acc@15 "
+        f"| Acc@30 | s / pair |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
     def f(v, fmt):
@@ -245,22 +284,41 @@ def bench_matchers(args) -> str:
 
     for r in rows:
         if "skip" in r:
-            lines.append(f"| {r['name']} | {r['skip']} |  |  |  |  |  |  |  |  |  |")
+            lines.append(f"| {r['name']} | {r['skip']} |  |  |  |  |  |  |  |  |  |  |  |")
             continue
         lines.append(
             f"| {r['name']} | {f(r['s_per_call'], '.3f')} | {f(r['load_s'], '.1f')} | {f(r['syn_matches'], '.0f')} "
-            f"| {f(r['syn_prec'], '.3f')} | {f(r['syn_cerr'], '.2f')} | {f(r.get('lmo_med'), '.1f')} "
-            f"| {f(r.get('lmo_acc15'), '.2f')} | {f(r.get('lmo_acc30'), '.2f')} | {f(r.get('lmo_matches'), '.0f')} "
-            f"| {f(r.get('lmo_s'), '.3f')} |")
-    if args.synthetic_pairs:
-        lines.append(f"| *baseline: identity H / identity R* | | | | | {np.median(ident_syn):.2f} "
-                     f"| {f(float(np.median(ident_lmo)) if lmo else None, '.1f')} "
-                     f"| {f(float(np.mean(np.asarray(ident_lmo) < 15)) if lmo else None, '.2f')} "
-                     f"| {f(float(np.mean(np.asarray(ident_lmo) < 30)) if lmo else None, '.2f')} | | |")
+            f"| {f(r['syn_prec'], '.3f')} | {f(r['syn_cerr'], '.2f')} | {f(r.get('lmo_matches'), '.0f')} "
+            f"| {f(r.get('lmo_eprec'), '.3f')} | {f(r.get('lmo_correct'), '.0f')} | {f(r.get('lmo_med'), '.1f')} "
+            f"| {f(r.get('lmo_acc15'), '.2f')} | {f(r.get('lmo_acc30'), '.2f')} | {f(r.get('lmo_s'), '.3f')} |")
+    if args.synthetic_pairs or lmo:
+        def agg(values, fn, fmt):
+            return f(float(fn(np.asarray(values))), fmt) if len(values) else "-"
+
+        lines.append(
+            "| *baseline: random matches / identity H / identity R* | | | "
+            f"| {agg(rand_syn, np.mean, '.3f')} | {agg(ident_syn, np.median, '.2f')} | "
+            f"| {agg(rand_lmo, np.mean, '.3f')} | | {agg(ident_lmo, np.median, '.1f')} "
+            f"| {agg(ident_lmo, lambda e: np.mean(e < 15), '.2f')} "
+            f"| {agg(ident_lmo, lambda e: np.mean(e < 30), '.2f')} | |")
+    # paired comparison over the LM-O pairs (same pairs for every backend)
+    done = [r for r in rows if "per_pair_prec" in r]
+    paired = []
+    for i, a in enumerate(done):
+        for b in done[i + 1:]:
+            d = a["per_pair_prec"] - b["per_pair_prec"]
+            boot = [np.mean(d[rng.integers(0, len(d), len(d))]) for _ in range(2000)]
+            more = np.mean(a["per_pair_correct"] > b["per_pair_correct"])
+            paired.append(f"- {a['name']} - {b['name']}: epipolar precision {np.mean(d):+.3f} (bootstrap 95 % CI "
+                          f"{np.percentile(boot, 2.5):+.3f}..{np.percentile(boot, 97.5):+.3f}), higher on "
+                          f"{np.mean(d > 0):.0%} of the pairs; more correct matches on {more:.0%}")
     note = (f"{args.synthetic_pairs} synthetic homography pairs (seed {args.seed}), {len(lmo)} LM-O pairs "
-            f"(paper protocol, {'whole crops' if args.no_masks else 'matches inside the CAD silhouettes'})"
+            f"({args.protocol} protocol, {'whole crops' if args.no_masks else 'matches inside the CAD silhouettes'})"
             + ("" if lmo else " [LM-O data not found: skipped]"))
-    return "\n".join(lines) + "\n\n" + note + "\n"
+    text = "\n".join(lines) + "\n\n" + note + "\n"
+    if paired:
+        text += "\nPaired over the LM-O pairs:\n\n" + "\n".join(paired) + "\n"
+    return text
 
 
 KINDS: dict[str, Callable] = {"matcher": bench_matchers}  # add "segmenter" / "descriptor" benches here
@@ -285,8 +343,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
-    ap.add_argument("--synthetic-pairs", type=int, default=8)
+    ap.add_argument("--synthetic-pairs", type=int, default=6)
     ap.add_argument("--lmo-pairs", type=int, default=16)
+    ap.add_argument("--protocol", default="paper", help="LM-O pair protocol of lmo_pairs.py: paper | wide")
     ap.add_argument("--lmo", type=Path, default=DEFAULT_LMO, help="../shared/data/lmo")
     ap.add_argument("--ransac-px", type=float, default=1.0,
                     help="LM-O essential-matrix RANSAC threshold in original-image pixels")

@@ -42,12 +42,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", type=int, default=16, help="size of the frame pool")
+    ap.add_argument("--frames", type=int, default=20, help="size of the frame pool")
     ap.add_argument("--prompts", type=int, default=3, help="prompt frames per object")
     ap.add_argument("--targets", type=int, default=4, help="target frames per object")
     ap.add_argument("--distractors", type=int, default=8, help="background proposals per target frame")
     ap.add_argument("--grid", type=int, default=6, help="points per side of the distractor proposals")
-    ap.add_argument("--sam-scales", default="128,640", help="sam-pool: longest side of the pasted prompt crop")
+    ap.add_argument("--sam-scales", default="128", help="sam-pool: longest side of the pasted prompt crop")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -80,6 +80,9 @@ def main(argv=None) -> int:
     scales = [int(s) for s in args.sam_scales.split(",") if s]
     sams = {s: SamPoolDescriptor(seg, DescriptorParams(sam_crop_long_side=s)) for s in scales}
     region_descs = {"color": color, "hsv": colour_only, "disk-pool": disk}
+    for tw in (0.25, 0.75):
+        region_descs[f"color-tex{tw}"] = ColorTextureDescriptor(DescriptorParams(texture_weight=tw), name=f"tex{tw}")
+    box_variants = ("color", "hsv")  # unmasked variants evaluated for these (disk-pool's box variant: see docs)
 
     times = defaultdict(list)  # descriptor -> seconds per embedding
     cand = {}  # frame -> dict(obj_ids, descs{variant: (n, D)})
@@ -109,7 +112,8 @@ def main(argv=None) -> int:
                 t0 = time.perf_counter()
                 d[name + "/masked"] = desc.embed_regions(img, masks, boxes)
                 times[name].append((time.perf_counter() - t0) / len(boxes))
-                d[name + "/box"] = desc.embed_regions(img, None, boxes)
+                if name in box_variants:
+                    d[name + "/box"] = desc.embed_regions(img, None, boxes)
             s0 = sams[scales[0]]
             t0 = time.perf_counter()
             d["sam-pool/masked"] = s0.embed_regions(img, masks, boxes)
@@ -122,7 +126,12 @@ def main(argv=None) -> int:
             pd = {}
             for name, desc in region_descs.items():
                 pd[name + "/masked"] = desc.embed([crop], [cmask])[0]
-                pd[name + "/box"] = desc.embed([crop])[0]
+                if name in box_variants:
+                    pd[name + "/box"] = desc.embed([crop])[0]
+            # upper bound for sam-pool: the prompt pooled from its own full frame like the candidates
+            # (only possible when the prompt is given as a box in a full image)
+            pd["sam-frame/masked"] = sams[scales[0]].embed_regions(img, [gt_masks[j]])[0]
+            pd["sam-frame/box"] = sams[scales[0]].embed_regions(img, [None], [gt_boxes[j]])[0]
             for s, sd in sams.items():
                 # what sd.embed([crop], [mask]) does, pooling the masked and the unmasked crop from one pass
                 t0 = time.perf_counter()
@@ -140,10 +149,14 @@ def main(argv=None) -> int:
 
     variants: dict[str, list[tuple[str, str]]] = {}
     for mode in ("masked", "box"):
-        for name in ("color", "hsv", "disk-pool"):
-            variants[f"{name} ({mode})"] = single(name, mode)
+        for name in region_descs:
+            if mode == "masked" or name in box_variants:
+                variants[f"{name} ({mode})"] = single(name, mode)
         for s in scales:
-            variants[f"sam-pool, prompt at {s} px ({mode})"] = [(f"sam-pool@{s}/{mode}", f"sam-pool/{mode}")]
+            variants[f"sam-pool, prompt crop pasted at {s} px ({mode})"] = [(f"sam-pool@{s}/{mode}",
+                                                                             f"sam-pool/{mode}")]
+        variants[f"sam-pool, prompt pooled from its full frame ({mode})"] = [(f"sam-frame/{mode}",
+                                                                               f"sam-pool/{mode}")]
     s_best = scales[0]
     for mode in ("masked",):
         c = ("color/" + mode, "color/" + mode)
@@ -153,6 +166,7 @@ def main(argv=None) -> int:
         variants[f"color+disk-pool ({mode})"] = [c, dk]
         variants[f"disk-pool+sam-pool ({mode})"] = [dk, sp]
         variants[f"color+disk-pool+sam-pool ({mode})"] = [c, dk, sp]
+        variants[f"color+sam-pool from full frame ({mode})"] = [c, ("sam-frame/" + mode, "sam-pool/" + mode)]
 
     results = {}
     for label, parts in variants.items():

@@ -16,8 +16,8 @@ class ModelConfig:
     """Which backends run, on which device, and where their weights come from."""
 
     segmenter: str = "mobilesam"
-    matcher: str = "lightglue-disk"
-    descriptor: str = "sam-pool"
+    matcher: str = "lightglue-aliked"  # chosen by pipelines/bench_models.py (docs/benchmarks.md)
+    descriptor: str = "color"
     device: str = "auto"  # auto = cuda if available, else cpu
     weights: dict[str, str] = field(default_factory=dict)  # explicit weight paths: {"mobilesam": "/p/x.pt"}
     allow_download: bool = False  # fetch missing weights from their public URL (needs network)

@@ -39,7 +39,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .crop import make_crop, mask_box
+from .crop import make_crop
 from .types import Crop, Matches, Proposal
 
 __all__ = ["DetectConfig", "Detection", "Detector", "SIGMA", "DetectionError"]
@@ -246,13 +246,11 @@ class Detector:
         """Peaks of the similarity between the prompt's SAM features (inside its mask) and the target's."""
         seg = self.models.segmenter
         fp = seg.image_features(pc.image)  # (C, hp, wp)
-        sp = seg.feature_stride(pc.image.shape)
         hp, wp = fp.shape[1:]
         cm = cv2.resize(pc.mask.astype(np.uint8), (wp, hp), interpolation=cv2.INTER_AREA) > 0 \
             if pc.mask is not None else np.ones((hp, wp), bool)
         if not cm.any():
             cm[:] = True
-        del sp
         P = fp[:, cm].T
         P /= np.linalg.norm(P, axis=1, keepdims=True) + 1e-8
         ft = seg.image_features(target)
@@ -326,31 +324,35 @@ class Detector:
                              seconds=seconds)
 
         t0 = time.perf_counter()
-        crops = [make_crop(target_image, p.box, K=K_target, size=cfg.crop_size, mask=p.mask,
-                           enlarge=cfg.crop_enlarge, square=True) for p in props]
-        seconds["crop"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
         q = self.prompt_embedding(prompt)
-        emb = np.asarray(self.models.descriptor.embed([c.image for c in crops], masks=[c.mask for c in crops]),
-                         np.float32)
+        emb = np.asarray(self.models.descriptor.embed_regions(target_image, [p.mask for p in props],
+                                                               [p.box for p in props]), np.float32)
         glob = emb @ q
         seconds["retrieve"] = time.perf_counter() - t0
         rows = [{"box": [float(v) for v in p.box], "score": float(p.score), "global": float(g), "criterion": None,
                  "num_matches": None} for p, g in zip(props, glob)]
+        crops: dict[int, Crop] = {}
+
+        def crop(i: int) -> Crop:
+            if i not in crops:
+                crops[i] = make_crop(target_image, props[i].box, K=K_target, size=cfg.crop_size, mask=props[i].mask,
+                                     enlarge=cfg.crop_enlarge, square=True)
+            return crops[i]
+
         order = np.argsort(-glob)
 
         t0 = time.perf_counter()
         sig = self.sigma
         if cfg.mode == "global-only":
             best = int(order[0])
-            best_m = self._match(prompt, crops[best].image, crops[best].mask)
+            best_m = self._match(prompt, crop(best).image, crop(best).mask)
             rows[best]["num_matches"] = len(best_m)
             best_crit = float(glob[best])
         else:
             best, best_crit, best_m = -1, -1.0, None
             for i in order[: max(1, cfg.top_k)]:
                 i = int(i)
-                m = self._match(prompt, crops[i].image, crops[i].mask)
+                m = self._match(prompt, crop(i).image, crop(i).mask)
                 crit = float((m.confidence >= sig).sum()) / max(len(m), cfg.criterion_min_matches)
                 rows[i]["criterion"] = crit
                 rows[i]["num_matches"] = len(m)
@@ -358,7 +360,7 @@ class Detector:
                     best, best_crit, best_m = i, crit, m
         seconds["rerank"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_all
-        det = Detection("ok", "", box=props[best].box.copy(), mask=props[best].mask, crop=crops[best],
+        det = Detection("ok", "", box=props[best].box.copy(), mask=props[best].mask, crop=crop(best),
                         prompt_crop=prompt, matches=best_m, proposals=rows, chosen=best, score=best_crit,
                         seconds=seconds)
         if cfg.mode == "full" and best_crit < cfg.min_criterion:
@@ -380,5 +382,3 @@ def proposals_box_recall(proposals: list[Proposal], box: np.ndarray, iou: float 
             return True
     return False
 
-
-_ = mask_box  # re-exported helper used by callers building boxes from masks

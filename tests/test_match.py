@@ -122,12 +122,12 @@ def test_pixel_convention(name, no_network):
     good = np.linalg.norm(r, axis=1) < 3
     assert good.sum() >= 30
     med = np.median(r[good], axis=0)
-    assert np.all(np.abs(med) < 0.35), f"{name}: median offset {med} px (a half-pixel slip gives 1.0)"
+    assert np.all(np.abs(med) < 0.35), f"{name}: median offset {med} px (OpenCV-convention keypoints give 1.0)"
 
 
 @pytest.mark.parametrize("name", ["sift", "xfeat", "xfeat-star", "lightglue-disk"])
 def test_odd_size_crops(name, no_network):
-    """Crops of odd sizes (internally resized to the network's multiples) map back to their own pixels."""
+    """Crops of odd sizes (internally scaled and padded to the network's multiples) map back to their own pixels."""
     base = texture(640, 480)
     x0, y0 = 101, 57
     crop0 = base[y0:y0 + 217, x0:x0 + 301]  # 301 x 217
@@ -178,8 +178,11 @@ def test_models_load_once_and_are_shared(pair, no_network):
     keys = set(M._MODEL_CACHE)
     b = M.build_matcher("xfeat", CPU, max_size=256, min_size=256)
     b.match(img0, img1)
-    assert set(M._MODEL_CACHE) == keys  # same (backend, device, weight file): nothing reloaded
-    assert any(k[0] == "xfeat" and k[2] == "cpu" for k in keys)
+    assert set(M._MODEL_CACHE) == keys  # same (network, device, weight file): nothing reloaded
+    assert any(k[0] == "xfeat" and k[1] == "cpu" for k in keys)
+    star = M.build_matcher("xfeat-star", CPU, **SMALL)
+    star.match(img0, img1)
+    assert set(M._MODEL_CACHE) == keys  # xfeat-star reuses the XFeat network
 
 
 def test_build_matcher_errors():
@@ -237,7 +240,7 @@ def test_loftr_architecture_and_checkpoint_roundtrip(no_weights, no_network, pai
     img0, img1, _ = pair
     res = m.match(img0, img1)  # runs end to end (random weights written by this test: no accuracy check)
     assert isinstance(res, Matches) and np.all((res.confidence >= 0) & (res.confidence <= 1))
-    loaded = next(v for k, v in M._MODEL_CACHE.items() if k[0] == "loftr")
+    loaded = next(v for k, v in M._MODEL_CACHE.items() if k[0] == "loftr-outdoor")
     assert not loaded.training
     for (k, a), (k2, b) in zip(ref.state_dict().items(), loaded.state_dict().items()):
         assert k == k2 and torch.equal(a, b)

@@ -27,18 +27,23 @@ def _kstr(K) -> str:
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("scene")
-    generate_scene(root, SceneConfig(views=8, seed=1, elevation_deg=(20, 45)))
+    generate_scene(root, SceneConfig(views=10, seed=1, elevation_deg=(25, 40)))
     gt = load_gt(root)
     masks = root / "masks"
     masks.mkdir()
     for im in gt["images"]:
         shutil.copy(root / im["mask"], masks / im["name"])
+    # a view without the object (the ground and distractors seen upside down), with an empty mask
+    import cv2
+
+    bgr = cv2.imread(str(root / "images" / "000.png"))
+    cv2.imwrite(str(root / "images" / "999.png"), np.ascontiguousarray(bgr[::-1, ::-1]))
+    cv2.imwrite(str(masks / "999.png"), np.zeros(bgr.shape[:2], np.uint8))
     return root, gt
 
 
 def _fast_config() -> ReconstructConfig:
-    cfg = ReconstructConfig()
-    cfg.models.matcher = "sift"
+    cfg = ReconstructConfig()  # default models (the detector is replaced by the GT masks)
     cfg.mapper.num_neighbors = 3
     cfg.mapper.crop_size = 512
     return cfg
@@ -83,7 +88,7 @@ def test_outputs_and_report(scene, full_run):
     assert np.allclose(T.rotation.matrix(), np.eye(3), atol=1e-9) and np.allclose(T.translation, 0, atol=1e-9)
     assert report["finished"] is True
     assert report["totals"]["registered"] == len(gt["images"])
-    assert all(v["status"] == "registered" for v in report["views"])
+    assert all(v["status"] == "registered" for v in report["views"] if v["name"] != "999.png")
     assert (out / "points.ply").stat().st_size > 1000
     assert len(list((out / "masks").glob("*.png"))) == len(gt["images"]) + 1
     # semi-dense tracks span more than two views
@@ -111,8 +116,11 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
             raise KeyboardInterrupt
 
     monkeypatch.setattr(mapper_mod._Run, "checkpoint", checkpoint)
+    # reuse the full run's matches (this test is about the mapping state; matching is cached alike)
+    (out / "cache").mkdir(parents=True)
+    shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
     with pytest.raises(KeyboardInterrupt):
-        _run(scene, out)
+        _run(scene, out, resume=True)  # a folder with only cache/ resumes from that cache
     monkeypatch.setattr(mapper_mod._Run, "checkpoint", orig)
     rec, report = load_output(out)  # a valid output folder after the interruption
     assert report["finished"] is False
@@ -129,28 +137,12 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
     assert len(list((out / "cache" / "matches").glob("*.npz"))) == res.report["pairs"]
 
 
-def test_view_without_the_object_gets_a_reason(scene, tmp_path):
-    root, gt = scene
-    images = tmp_path / "images"
-    masks = tmp_path / "masks"
-    shutil.copytree(root / "images", images)
-    shutil.copytree(root / "masks", masks)
-    # a view of the ground only: no object, an empty mask
-    rgb = np.asarray(__import__("PIL.Image", fromlist=["Image"]).open(images / "000.png"))
-    empty = np.zeros(rgb.shape[:2], np.uint8)
-    import cv2
-
-    cv2.imwrite(str(images / "999.png"), np.ascontiguousarray(rgb[::-1, ::-1, ::-1]))
-    cv2.imwrite(str(masks / "999.png"), empty)
-    res = reconstruct(images, root / "prompt.png", tmp_path / "out", _fast_config(),
-                      intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]),
-                      masks=masks)
-    entry = next(v for v in res.report["views"] if v["name"] == "999.png")
+def test_view_without_the_object_gets_a_reason(full_run):
+    entry = next(v for v in full_run.report["views"] if v["name"] == "999.png")
     assert entry["status"] == "failed"
     assert "empty" in entry["reason"]
-    assert res.num_registered == len(gt["images"])
-    report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert any(v["name"] == "999.png" and v["reason"] for v in report["views"])
+    report = json.loads((full_run.out_dir / "report.json").read_text())
+    assert any(v["name"] == "999.png" and "empty" in v["reason"] for v in report["views"])
 
 
 @pytest.mark.slow
@@ -161,4 +153,6 @@ def test_default_models_with_detection(scene, tmp_path):
                       intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]))
     ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
     assert ev["registered"] >= len(gt["images"]) - 1
+    entry = next(v for v in res.report["views"] if v["name"] == "999.png")
+    assert entry["status"] == "failed" and entry["reason"]
     assert ev["rot_err_aligned_median"] < 2.0

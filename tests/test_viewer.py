@@ -7,6 +7,7 @@ points, images, masks and a report.json as the mapper writes them (schema: popes
 from __future__ import annotations
 
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -267,9 +268,12 @@ def test_view_command_renders_cloud_and_status_list(tmp_path, browser):
         img = shots[-1]
         assert img.shape == (800, 1280, 3)
         assert count_color(img, (255, 140, 0), tol=40) > 200  # the orange prompt frustum
+        proc.send_signal(signal.SIGINT)  # Ctrl-C stops the server cleanly
+        assert proc.wait(timeout=15) == 0
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        if proc.poll() is None:
+            proc.terminate()
+            proc.wait(timeout=10)
 
 
 def test_live_viewer_shows_growth_and_flies_to_a_view(browser):

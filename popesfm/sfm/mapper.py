@@ -76,7 +76,10 @@ class MapperConfig:
 class ReconstructConfig:
     """Everything :func:`reconstruct` needs; ``--set section.key=value`` reaches every field."""
 
-    models: ModelConfig = field(default_factory=ModelConfig)
+    # A sparse matcher: a view's keypoints are the same in every pair it is matched in, so tracks chain
+    # across views exactly (semi-dense matchers need quantisation and lose track continuity; measured on
+    # synthetic scenes in docs/benchmarks.md).
+    models: ModelConfig = field(default_factory=lambda: ModelConfig(matcher="xfeat", descriptor="color"))
     mapper: MapperConfig = field(default_factory=MapperConfig)
     detect: Any = None  # popesfm.detect.DetectConfig (filled lazily)
     bundle: Any = None  # popesfm.geometry.bundle.BundleConfig (filled lazily)
@@ -84,12 +87,9 @@ class ReconstructConfig:
 
     def __post_init__(self) -> None:
         if self.detect is None:
-            try:
-                from ..detect import DetectConfig
+            from ..detect import DetectConfig
 
-                self.detect = DetectConfig()
-            except ImportError:  # TEMP until detect.py lands
-                pass
+            self.detect = DetectConfig()
         if self.bundle is None:
             from ..geometry.bundle import BundleConfig
 
@@ -123,8 +123,9 @@ def _prepare_out(out_dir: Path, resume: bool, overwrite: bool) -> OutputLayout:
     layout = OutputLayout(Path(out_dir))
     if layout.root.exists() and any(layout.root.iterdir()):
         if resume:
-            if not layout.report.is_file():
-                raise ReconstructError(f"--resume: {layout.root} has no report.json to resume from")
+            if not layout.report.is_file() and not layout.cache.is_dir():
+                raise ReconstructError(f"--resume: {layout.root} is not a popesfm output folder (no report.json, "
+                                       f"no cache/); nothing to resume")
         elif overwrite:
             import shutil
 
@@ -257,22 +258,28 @@ class _Run:
                 log.warning("viewer: %s", exc)
 
     def model(self, kind: str):
+        """The shared models (loaded lazily, once): ``"models"`` (segmenter, descriptor, matcher) or
+        ``"detector"`` (POPE's detector over them)."""
         if kind not in self._models:
-            mc = self.cfg.models
-            if kind == "matcher":
-                from ..models.match import build_matcher
+            if kind == "models":
+                from ..pose import load_models
 
-                self._models[kind] = build_matcher(mc.matcher, mc)
+                self._models[kind] = load_models(self.cfg.models)
             elif kind == "detector":
                 from ..detect import Detector
 
-                self._models[kind] = Detector(mc, self.cfg.detect)
-            elif kind == "descriptor":
-                from ..models.describe import build_descriptor
-
-                seg = self.model("detector").segmenter if hasattr(self.model("detector"), "segmenter") else None
-                self._models[kind] = build_descriptor(mc.descriptor, mc, segmenter=seg)
+                self._models[kind] = Detector(self.model("models"), self.cfg.detect)
+            else:
+                raise KeyError(kind)
         return self._models[kind]
+
+    @property
+    def matcher(self):
+        return self.model("models").matcher
+
+    @property
+    def descriptor(self):
+        return self.model("models").descriptor
 
 
 def _detect(run: _Run, masks_dir: Path | None) -> None:
@@ -286,6 +293,24 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
         from ..io import load_mask
 
         prompt_mask = load_mask(Path(masks_dir) / Path(prompt.path).name)
+    prompt_crop = None
+    need_detector = masks_dir is None and any(not (det_cache / f"{v.name}.npz").is_file() for v in run.views)
+    cached_prompt_mask = run.layout.mask_path(prompt.name)
+    if prompt_mask is None and cached_prompt_mask.is_file():
+        from ..io import load_mask
+
+        prompt_mask = load_mask(cached_prompt_mask)  # segmented in an earlier (interrupted) run
+        if prompt_mask.shape != prompt_img.shape[:2]:
+            prompt_mask = None
+    if prompt_mask is None and need_detector:
+        import cv2
+
+        # the detector segments the prompt (a tight view of the object) once; reused for every view
+        prompt_crop = run.model("detector").prepare_prompt(prompt_img, prompt.K, None)
+        prompt_mask = cv2.resize(prompt_crop.mask.astype(np.uint8), (prompt.width, prompt.height),
+                                 interpolation=cv2.INTER_NEAREST) > 0
+    elif need_detector:
+        prompt_crop = run.model("detector").prepare_prompt(prompt_img, prompt.K, prompt_mask)
     if prompt_mask is None:
         prompt_mask = np.ones(prompt_img.shape[:2], bool)
     save_mask(run.layout.mask_path(prompt.name), prompt_mask)
@@ -331,7 +356,8 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
                 else:
                     found, score = True, 1.0
         else:
-            det = run.model("detector").detect(prompt_img, prompt_mask, image)
+            det = run.model("detector").detect(prompt_img, prompt_mask, image, K_prompt=prompt.K, K_target=v.K,
+                                               prompt=prompt_crop)
             score = float(getattr(det, "score", 0.0))
             if det.ok:
                 found, mask = True, det.mask
@@ -371,7 +397,7 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
                 descs = d["desc"]
         if descs is None:
             try:
-                desc = run.model("descriptor")
+                desc = run.descriptor
                 crops = [run.all[i].crop(224, mc.crop_enlarge) for i in active]
                 descs = desc.embed([c.image for c in crops], [c.mask for c in crops])
                 np.savez(dcache, names=np.array(names), desc=descs)
@@ -393,7 +419,7 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
         cached = (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file()
         if not cached:
             run.stage(f"match {n + 1}/{len(pairs)}", b.name)
-            matcher = matcher or run.model("matcher")
+            matcher = matcher or run.matcher
         out[(i, j)] = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
                                   object_centric=not mc.use_background, cache_dir=run.layout.cache)
         run.timed("match", t)
@@ -473,7 +499,7 @@ def _register_initial(run: _Run, pair_stats) -> bool:
     prompt = run.prompt
     for n_in, j in cands:
         v = run.all[j]
-        corr = graph.find_correspondences_between_images(prompt.image_id, v.image_id)
+        corr = graph.extract_matches_between_images(prompt.image_id, v.image_id)
         corr = np.asarray(corr, dtype=np.int64).reshape(-1, 2)
         kp0 = np.asarray(run.db.read_keypoints(prompt.image_id))[:, :2]
         kp1 = np.asarray(run.db.read_keypoints(v.image_id))[:, :2]
@@ -659,9 +685,10 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     images, prompt = Path(images), Path(prompt)
     layout = _prepare_out(Path(out), resume, overwrite)
     run = _Run(layout, cfg, observer)
-    if resume:
+    if resume and layout.report.is_file():
         prev = read_report(layout.root)
         run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
+        run.report["resumed"] = int(prev.get("resumed", 0))
     try:
         p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
     except ImageError as exc:
