@@ -94,12 +94,25 @@ def apply_cli_overrides(cfg, overrides):
         raise UserError(str(exc)) from None
 
 
+def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay valid, --resume continues
+    raise KeyboardInterrupt
+
+
 def run() -> None:  # pragma: no cover - console entry used by `python -m popesfm`
+    import signal
+
+    signal.signal(signal.SIGTERM, _sigterm)
     try:
-        main(standalone_mode=True)
-    except KeyboardInterrupt:
-        click.echo("popesfm: interrupted", err=True)
+        rv = main(standalone_mode=False)
+    except click.ClickException as exc:  # usage errors and UserError: one line, their exit code
+        exc.show()
+        sys.exit(exc.exit_code)
+    except (KeyboardInterrupt, click.Abort):
+        click.echo("popesfm: interrupted; the output folder is valid, continue with --resume", err=True)
         sys.exit(EXIT_INTERRUPTED)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    sys.exit(rv if isinstance(rv, int) else 0)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -169,7 +182,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         result = reconstruct(images, prompt, out, cfg, intrinsics=intrinsics, prompt_intrinsics=prompt_intrinsics,
                              masks=masks, resume=resume, overwrite=overwrite, observer=observer)
     except ReconstructError as exc:
-        raise UserError(str(exc), code=EXIT_FAILURE) from None
+        raise UserError(str(exc), code=exc.code) from None
     except MissingWeightsError as exc:
         raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
     except (FileNotFoundError, NotADirectoryError, PermissionError) as exc:

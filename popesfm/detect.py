@@ -96,7 +96,8 @@ class Detection:
     prompt's K was given); ``matches`` are prompt-crop <-> target-crop matches of the winner (each in its
     crop's pixels).  ``proposals`` holds, per proposal, ``box``, ``score`` (segmenter), ``global`` (cosine)
     and ``criterion`` (None when not re-ranked); ``chosen`` indexes it (-1: none).  ``status`` is "ok" or
-    "failed" with a ``reason``; ``seconds`` per stage.
+    "failed" with a ``reason``; ``seconds`` per stage.  ``candidates`` maps each re-ranked (or, for
+    global-only, the chosen) proposal index to its (crop, matches), for diagnostics and ablations.
     """
 
     status: str
@@ -110,6 +111,7 @@ class Detection:
     chosen: int = -1
     score: float = 0.0
     seconds: dict[str, float] = field(default_factory=dict)
+    candidates: dict[int, tuple[Crop, Matches]] = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -343,9 +345,11 @@ class Detector:
 
         t0 = time.perf_counter()
         sig = self.sigma
+        cands: dict[int, tuple[Crop, Matches]] = {}
         if cfg.mode == "global-only":
             best = int(order[0])
             best_m = self._match(prompt, crop(best).image, crop(best).mask)
+            cands[best] = (crop(best), best_m)
             rows[best]["num_matches"] = len(best_m)
             best_crit = float(glob[best])
         else:
@@ -353,6 +357,7 @@ class Detector:
             for i in order[: max(1, cfg.top_k)]:
                 i = int(i)
                 m = self._match(prompt, crop(i).image, crop(i).mask)
+                cands[i] = (crop(i), m)
                 crit = float((m.confidence >= sig).sum()) / max(len(m), cfg.criterion_min_matches)
                 rows[i]["criterion"] = crit
                 rows[i]["num_matches"] = len(m)
@@ -362,7 +367,7 @@ class Detector:
         seconds["total"] = time.perf_counter() - t_all
         det = Detection("ok", "", box=props[best].box.copy(), mask=props[best].mask, crop=crop(best),
                         prompt_crop=prompt, matches=best_m, proposals=rows, chosen=best, score=best_crit,
-                        seconds=seconds)
+                        seconds=seconds, candidates=cands)
         if cfg.mode == "full" and best_crit < cfg.min_criterion:
             det.status = "failed"
             det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "

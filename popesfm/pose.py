@@ -29,7 +29,7 @@ from .geometry.twoview import TwoViewConfig, relative_pose, scale_from_box
 from .types import Matches, PoseResult
 
 __all__ = ["PoseConfig", "Models", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
-           "read_pairs", "save_visualisation", "default_K", "DEFAULT_MATCHER"]
+           "read_pairs", "save_visualisation", "pose_from_detection", "default_K", "DEFAULT_MATCHER"]
 
 # Matcher of the pose task: XFeat* (semi-dense) was the most accurate offline matcher on the LM-O pairs and
 # among the fastest on a CPU (pipelines/lmo.py; docs/benchmarks.md, "Two-view pose on LINEMOD-Occluded").
@@ -186,6 +186,26 @@ def estimate_pose(prompt: Any, target: Any, K_prompt: Any = None, K_target: Any 
         seconds["total"] = time.perf_counter() - t_all
         return _failed(str(exc), seconds)
     return _finish(det, Kp, Kt, cfg, seconds, t_all, warnings)
+
+
+def pose_from_detection(det: Detection, K_prompt: np.ndarray, K_target: np.ndarray,
+                        config: PoseConfig | None = None, candidate: int | None = None) -> PoseResult:
+    """The pose (``X_target = R @ X_prompt + t``) from a :class:`~popesfm.detect.Detection`: from its winner,
+    or from the re-ranked proposal ``candidate`` (an index of ``det.candidates``; e.g. the global top-1 for
+    the global-only ablation without detecting twice)."""
+    import copy
+
+    if candidate is not None and candidate != det.chosen:
+        crop, m = det.candidates[candidate]
+        det = copy.copy(det)
+        det.crop, det.matches, det.chosen = crop, m, candidate
+        det.box = np.asarray(det.proposals[candidate]["box"], np.float64)
+        det.mask = None  # the full-image mask of a non-winning proposal is not kept
+        crit = det.proposals[candidate]["criterion"]
+        det.score = float(crit if crit is not None else det.proposals[candidate]["global"])
+        det.status, det.reason = "ok", ""
+    return _finish(det, np.asarray(K_prompt, np.float64), np.asarray(K_target, np.float64), config or PoseConfig(),
+                   {}, time.perf_counter(), [])
 
 
 def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, seconds: dict[str, float],

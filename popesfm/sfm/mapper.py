@@ -43,7 +43,14 @@ log = logging.getLogger("popesfm.mapper")
 
 
 class ReconstructError(RuntimeError):
-    """A reconstruction could not start or finish; the message is one line and says what to do."""
+    """A reconstruction could not start or finish; the message is one line and says what to do.
+
+    ``code`` is the CLI exit code: 2 for bad input (fix the arguments / files), 1 when the job ran and failed.
+    """
+
+    def __init__(self, message: str, code: int = 1):
+        super().__init__(message)
+        self.code = code
 
 
 @dataclass
@@ -125,7 +132,7 @@ def _prepare_out(out_dir: Path, resume: bool, overwrite: bool) -> OutputLayout:
         if resume:
             if not layout.report.is_file() and not layout.cache.is_dir():
                 raise ReconstructError(f"--resume: {layout.root} is not a popesfm output folder (no report.json, "
-                                       f"no cache/); nothing to resume")
+                                       f"no cache/); nothing to resume", code=2)
         elif overwrite:
             import shutil
 
@@ -138,7 +145,7 @@ def _prepare_out(out_dir: Path, resume: bool, overwrite: bool) -> OutputLayout:
         else:
             raise ReconstructError(
                 f"output folder {layout.root} exists and is not empty; pass --resume to continue it or "
-                f"--overwrite to start again")
+                f"--overwrite to start again", code=2)
     layout.root.mkdir(parents=True, exist_ok=True)
     layout.masks.mkdir(exist_ok=True)
     layout.cache.mkdir(exist_ok=True)
@@ -169,7 +176,7 @@ def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | No
     try:
         pw, ph = image_size(prompt_path)
     except ImageError as exc:
-        raise ReconstructError(f"prompt: {exc}") from None
+        raise ReconstructError(f"prompt: {exc}", code=2) from None
     if prompt_intrinsics:
         pK = parse_intrinsics(prompt_intrinsics).K
         psrc = "given"
@@ -683,16 +690,19 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     """
     cfg = config or ReconstructConfig()
     images, prompt = Path(images), Path(prompt)
+    try:  # inputs first: a bad input never leaves an output folder behind
+        p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
+    except (ImageError, ValueError) as exc:
+        raise ReconstructError(str(exc), code=2) from None
+    if not views:
+        raise ReconstructError(f"none of the {len(problems)} image files in {images} can be read: "
+                               + "; ".join(f"{q['name']}: {q['reason']}" for q in problems[:3]), code=2)
     layout = _prepare_out(Path(out), resume, overwrite)
     run = _Run(layout, cfg, observer)
     if resume and layout.report.is_file():
         prev = read_report(layout.root)
         run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
         run.report["resumed"] = int(prev.get("resumed", 0))
-    try:
-        p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
-    except ImageError as exc:
-        raise ReconstructError(str(exc)) from None
     run.prompt, run.views, run.all = p, views, [p] + views
     run.report.update({"images_dir": str(images), "unreadable": problems, "config": _config_dict(cfg),
                        "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
