@@ -52,7 +52,7 @@ demo: $(STAMP)
 	$(VENV)/bin/popesfm demo --out $(DEMO_OUT)
 
 test: $(TEST_STAMP) test-sysdeps
-	$(PY) -m pytest -q -m "not slow"
+	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -m "not slow"
 
 test-all: $(TEST_STAMP) test-sysdeps
 	$(PY) -m pytest -q

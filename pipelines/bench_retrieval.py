@@ -71,8 +71,10 @@ def main(argv=None) -> int:
     frames = sorted({a for a, _ in prompt_keys} | set(target_frames))
     print(f"{len(pairs)} pairs, {len(prompt_keys)} prompts, {len(target_frames)} target frames", flush=True)
 
+    # distractor proposals: the settings of the measured run (docs/benchmarks.md), not the current defaults
     seg = build_segmenter("mobilesam", params=SegmenterParams(input_long_side=640, points_per_side=args.grid,
-                                                              embedding_cache=2))
+                                                              pred_iou_thresh=0.8, stability_score_thresh=0.85,
+                                                              max_proposals=60, embedding_cache=2))
     dparams = DescriptorParams()
     color = ColorTextureDescriptor(dparams)
     colour_only = ColorTextureDescriptor(DescriptorParams(texture_weight=0.0), name="hsv")

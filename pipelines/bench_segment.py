@@ -113,6 +113,7 @@ def main(argv=None) -> int:
     ap.add_argument("--min-visib", type=float, default=0.3)
     ap.add_argument("--settings", default="1024:16,1024:12,1024:8,640:16,640:12,640:8,640:16:skip,512:16")
     ap.add_argument("--segmenter", default="mobilesam")
+    ap.add_argument("--top", type=int, default=30, help="also report the recall of the best TOP proposals")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -135,6 +136,7 @@ def main(argv=None) -> int:
         params = SegmenterParams(**s)
         seg = build_segmenter(args.segmenter, params=params)
         found = 0
+        found_top = 0
         base_found = 0
         n_props, t_enc, t_dec, n_prompts, c_enc, c_dec = [], [], [], [], [], []
         for i in ids:
@@ -154,21 +156,23 @@ def main(argv=None) -> int:
             if len(gts[i]):
                 if len(boxes):
                     found += int((box_iou(gts[i], boxes).max(1) > 0.5).sum())
+                    found_top += int((box_iou(gts[i], boxes[:args.top]).max(1) > 0.5).sum())
                 base = grid_boxes(*img.shape[:2], max(1, len(props)))
                 base_found += int((box_iou(gts[i], base).max(1) > 0.5).sum())
             print(f"  {s} frame {i}: {len(props)} proposals, encode {t_enc[-1]:.2f}s, "
                   f"propose {t_dec[-1]:.2f}s", flush=True)
         # single prompt decodes on the last frame (embedding cached)
         g = gts[ids[-1]][0] if len(gts[ids[-1]]) else np.array([100, 100, 200, 200.0])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(3):
             seg.segment(images[ids[-1]], points=np.array([[(g[0] + g[2]) / 2, (g[1] + g[3]) / 2]]))
-        t_pt = (time.perf_counter() - t0) / 3
-        t0 = time.perf_counter()
+        t_pt, c_pt = (time.perf_counter() - t0) / 3, (time.process_time() - c0) / 3
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(3):
             seg.segment(images[ids[-1]], box=g, multimask=False)
-        t_box = (time.perf_counter() - t0) / 3
+        t_box, c_box = (time.perf_counter() - t0) / 3, (time.process_time() - c0) / 3
         rows.append({"setting": s, "recall": found / max(n_gt, 1), "baseline": base_found / max(n_gt, 1),
+                     "recall_top": found_top / max(n_gt, 1), "point_cpu": c_pt, "box_cpu": c_box,
                      "proposals": float(np.mean(n_props)), "prompts": float(np.mean(n_prompts)),
                      "encode": float(np.median(t_enc)), "propose": float(np.median(t_dec)),
                      "encode_cpu": float(np.median(c_enc)), "propose_cpu": float(np.median(c_dec)),
@@ -179,9 +183,10 @@ def main(argv=None) -> int:
              f"visib_fract >= {args.min_visib}; found = a proposal box with IoU > 0.5 against bbox_visib.", "",
              "Times are medians per frame: wall seconds (inflated when the CPU is shared) and process CPU "
              "seconds (all threads; / number of threads ~ wall time on an idle machine).", "",
-             "| input long side | grid | options | prompts decoded | proposals | recall | grid-box baseline "
-             "| encode wall / cpu s | propose wall / cpu s | total cpu s/frame | point prompt s | box prompt s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"| input long side | grid | options | prompts decoded | proposals | recall | recall of the best "
+             f"{args.top} | grid-box baseline | encode wall / cpu s | propose wall / cpu s | total cpu s/frame "
+             "| point prompt wall / cpu s | box prompt wall / cpu s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     from popesfm.models.segment import SegmenterParams as _P
     dflt = _P()
     for r in rows:
@@ -192,9 +197,11 @@ def main(argv=None) -> int:
                 opts.append(f"{key}={s[name]}")
         lines.append(f"| {s['input_long_side']} | {s['points_per_side']}x{s['points_per_side']} "
                      f"| {', '.join(opts) or '-'} "
-                     f"| {r['prompts']:.0f} | {r['proposals']:.1f} | {r['recall']:.2f} | {r['baseline']:.2f} "
+                     f"| {r['prompts']:.0f} | {r['proposals']:.1f} | {r['recall']:.2f} | {r['recall_top']:.2f} "
+                     f"| {r['baseline']:.2f} "
                      f"| {r['encode']:.2f} / {r['encode_cpu']:.2f} | {r['propose']:.2f} / {r['propose_cpu']:.2f} "
-                     f"| {r['encode_cpu'] + r['propose_cpu']:.2f} | {r['point']:.3f} | {r['box']:.3f} |")
+                     f"| {r['encode_cpu'] + r['propose_cpu']:.2f} | {r['point']:.3f} / {r['point_cpu']:.3f} "
+                     f"| {r['box']:.3f} / {r['box_cpu']:.3f} |")
     table = "\n".join(lines)
     print(table)
     if args.out:

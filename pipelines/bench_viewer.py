@@ -186,8 +186,10 @@ def part2(args) -> list[str]:
             with tempfile.TemporaryDirectory(prefix="popesfm-bench-") as tmp:
                 live = LiveViewer(port=0, verbose=False) if label == "with --viewer" else None
                 t = time.perf_counter()
+                # GT masks replace the detector so that the runs measure the mapper + viewer, not MobileSAM
                 res = reconstruct(scene / "images", scene / "prompt.png", Path(tmp) / "out", ReconstructConfig(),
-                                  intrinsics=fmt(K), prompt_intrinsics=fmt(pK), observer=CompositeObserver(live))
+                                  intrinsics=fmt(K), prompt_intrinsics=fmt(pK), masks=scene / "gt_masks",
+                                  observer=CompositeObserver(live))
                 walls[label].append(time.perf_counter() - t)
                 regs[label] = res.num_registered
                 if live is not None:
@@ -200,7 +202,7 @@ def part2(args) -> list[str]:
     return [
         "",
         f"`reconstruct` on the synthetic scene `{scene.name}` ({args.views} views, seed {args.seed}), "
-        f"{args.repeats} runs each, alternating, no browser attached:",
+        f"{args.repeats} runs each, alternating, GT masks instead of the detector, no browser attached:",
         "",
         "| run | wall (s), median | all runs (s) | registered |",
         "|---|---|---|---|",

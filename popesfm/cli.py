@@ -99,7 +99,11 @@ def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay
 
 
 def run() -> None:  # pragma: no cover - console entry used by `python -m popesfm`
+    import os
     import signal
+
+    # OpenMP's default busy-wait makes small networks 10-30x slower on a busy CPU (measured); set before torch loads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     signal.signal(signal.SIGTERM, _sigterm)
     try:

@@ -6,9 +6,13 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    user's, or MobileSAM's answer to a centre box prompt (the prompt is a tight crop of the object).
 2. **Proposals** (``mode="full"`` / ``"global-only"``): SAM masks of the target.  The paper runs SAM's
    automatic grid (25-107 s per frame on 2 CPU cores with MobileSAM); here the grid is replaced by point
-   prompts where the object is likely to be (``proposals="guided"``): clusters of the prompt's matches
-   against the whole target frame, peaks of the similarity between the prompt's SAM features and the
-   target's, plus an optional coarse grid (``grid_points``).  ``proposals="grid"`` is the automatic grid.
+   prompts where the object is likely to be (``proposals="guided"``): peaks of the back-projection of the
+   prompt's colour histogram onto the target (the likelihood ratio of each hue/saturation bin between the
+   prompt's object pixels and the whole target), clusters of the prompt's matches against the whole target
+   frame (with the prompt shrunk to ``guide_prompt_size`` so that its scale is near the object's in a
+   full frame), optionally peaks of the similarity between the prompt's SAM features and the target's,
+   plus an optional coarse grid (``grid_points``).  ``proposals="grid"`` is the automatic grid.  Recall of
+   each guide against the grid on LM-O: docs/benchmarks.md.
 3. **Crops**: each proposal box enlarged by ``crop_enlarge`` (30 %), made square, resized to ``crop_size``
    (512) with the crop's intrinsics (:func:`popesfm.crop.make_crop`).
 4. **Global retrieval**: cosine similarity of the prompt's global descriptor with each proposal's; the
@@ -70,21 +74,26 @@ class DetectConfig:
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
     top_k: int = 3  # proposals re-ranked by matching (paper: 3)
+    criterion: str = "auto"  # "fraction" (paper) | "count" | "auto" = CRITERION[matcher] (see the module docstring)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
-    criterion_min_matches: int = 20  # denominator floor of the re-rank criterion
+    criterion_min_matches: int = 20  # denominator floor of the "fraction" criterion
     min_criterion: float = 0.0  # best criterion below this -> status "failed" (no proposal resembles the prompt)
     # proposals
     proposals: str = "guided"  # "guided" (matches + feature similarity + coarse grid) | "grid" (automatic)
+    guide_colour: bool = True  # point prompts at peaks of the prompt's colour-histogram back-projection
     guide_matches: bool = True  # point prompts at clusters of the prompt's whole-frame matches
-    guide_features: bool = True  # point prompts at peaks of SAM-feature similarity with the prompt
+    guide_prompt_size: int = 160  # the prompt's longer side for the whole-frame guide matching
+    guide_features: bool = False  # point prompts at peaks of SAM-feature similarity with the prompt
     max_guided: int = 8  # at most this many point prompts from each guide
     cluster_radius: float = 0.05  # match-cluster radius, as a fraction of the target's longer side
-    grid_points: int = 4  # coarse grid added to the guided prompts (n x n; 0 = none)
+    grid_points: int = 0  # coarse grid added to the guided prompts (n x n; 0 = none)
     max_proposals: int = 30  # proposals kept for retrieval (best segmenter score first)
     # prompt mask and matching
     prompt_mask: str = "segment"  # "segment" (SAM, centre box prompt) | "full" (no mask)
     mask_matching: bool = True  # restrict re-rank / pose matches to the (dilated) masks
     mask_dilate: float = 0.04  # mask dilation, as a fraction of the crop side
+    refine_mask: bool = True  # grow the winner's mask with SAM prompted at its confident matches
+    refine_max_growth: float = 4.0  # a refined mask may be at most this many times the winner's area
 
 
 @dataclass
@@ -164,6 +173,35 @@ def _peaks(heat: np.ndarray, max_n: int, min_dist: int = 2) -> list[tuple[int, i
     return out
 
 
+def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int) -> np.ndarray:
+    """Peaks (COLMAP points) of the back-projection of the prompt object's hue/saturation histogram.
+
+    Each bin's value is the likelihood ratio between the prompt's object pixels and the whole target
+    (colours common in the target count little), capped at its 95th percentile; the back-projection is
+    blurred at 1/40 of the target's longer side and its maxima taken at least 24 px apart.
+    """
+    hp = cv2.cvtColor(prompt, cv2.COLOR_RGB2HSV)
+    ht = cv2.cvtColor(target, cv2.COLOR_RGB2HSV)
+    m = None if mask is None else mask.astype(np.uint8)
+    bins, ranges = [30, 16], [0, 180, 0, 256]
+    fg = cv2.calcHist([hp], [0, 1], m, bins, ranges)
+    bg = cv2.calcHist([ht], [0, 1], None, bins, ranges)
+    ratio = (fg / max(float(fg.sum()), 1.0)) / (bg / max(float(bg.sum()), 1.0) + 1e-6)
+    if not (fg > 0).any():
+        return np.zeros((0, 2))
+    ratio = np.minimum(ratio, np.percentile(ratio[fg > 0], 95))
+    ratio = (ratio / max(float(ratio.max()), 1e-12) * 255).astype(np.float32)
+    bp = cv2.calcBackProject([ht], [0, 1], ratio, ranges, 1).astype(np.float32)
+    s = max(target.shape[:2]) / 40.0
+    k = int(2 * s) | 1
+    bp = cv2.GaussianBlur(bp, (k, k), s)
+    cell = 8
+    small = cv2.resize(bp, (max(1, bp.shape[1] // cell), max(1, bp.shape[0] // cell)), interpolation=cv2.INTER_AREA)
+    pk = _peaks(small, max_n, min_dist=3)
+    sx, sy = bp.shape[1] / small.shape[1], bp.shape[0] / small.shape[0]
+    return np.array([[(c + 0.5) * sx, (r + 0.5) * sy] for r, c, v in pk if v > 0]).reshape(-1, 2)
+
+
 class Detector:
     """POPE's open-world detector, holding the models (loaded once, reused for every call).
 
@@ -185,6 +223,22 @@ class Detector:
             return float(self.config.sigma)
         name = getattr(self.models.matcher, "name", "")
         return SIGMA.get(name, 0.8)
+
+    @property
+    def criterion(self) -> str:
+        if self.config.criterion != "auto":
+            return self.config.criterion
+        return CRITERION.get(getattr(self.models.matcher, "name", ""), "fraction")
+
+    def criterion_value(self, m: Matches) -> float:
+        """Re-rank criterion of one crop's matches: "fraction" = share of matches with confidence >= sigma
+        (denominator at least ``criterion_min_matches``), "count" = their number."""
+        n_conf = float((m.confidence >= self.sigma).sum())
+        if self.criterion == "count":
+            return n_conf
+        if self.criterion == "fraction":
+            return n_conf / max(len(m), self.config.criterion_min_matches)
+        raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | auto)")
 
     # ------------------------------------------------------------------------------------------ prompt
     def prepare_prompt(self, prompt_image: np.ndarray, K_prompt: np.ndarray | None,
@@ -228,9 +282,15 @@ class Detector:
         cfg = self.config
         h, w = target.shape[:2]
         pts = []
+        if cfg.guide_colour:
+            t0 = time.perf_counter()
+            pts.append(_colour_peaks(pc.image, pc.mask, target, cfg.max_guided))
+            seconds["guide_colour"] = time.perf_counter() - t0
         if cfg.guide_matches:
             t0 = time.perf_counter()
-            m = self._match(pc, target, None)
+            small = make_crop(pc.image, np.array([0.0, 0.0, pc.image.shape[1], pc.image.shape[0]]),
+                              size=cfg.guide_prompt_size, mask=pc.mask, square=False)
+            m = self._guide_matcher().match(small.image, target, small.mask, None)
             seconds["guide_match"] = time.perf_counter() - t0
             if len(m):
                 pts.append(_clusters(m.kpts1, m.confidence, cfg.cluster_radius * max(h, w), cfg.max_guided))
@@ -243,6 +303,20 @@ class Detector:
             xs, ys = np.meshgrid(g * w, g * h)
             pts.append(np.stack([xs.ravel(), ys.ravel()], 1))
         return np.concatenate(pts) if pts else np.zeros((0, 2))
+
+    def _guide_matcher(self):
+        """The pose matcher, but accepting small images as they are (the shrunk prompt is not upscaled)."""
+        if getattr(self, "_gm", None) is None:
+            from .models.match import build_matcher
+
+            mm = self.models.matcher
+            name = getattr(mm, "name", None)
+            mcfg = getattr(self.models, "config", None)
+            try:
+                self._gm = build_matcher(name, mcfg, min_size=min(64, self.config.guide_prompt_size))
+            except (TypeError, ValueError):
+                self._gm = mm
+        return self._gm
 
     def _feature_peaks(self, pc: Crop, target: np.ndarray, max_n: int) -> np.ndarray:
         """Peaks of the similarity between the prompt's SAM features (inside its mask) and the target's."""
@@ -283,6 +357,42 @@ class Detector:
         seconds["propose"] = time.perf_counter() - t0
         props = sorted(props, key=lambda p: -p.score)[: cfg.max_proposals]
         return props
+
+    def _refine(self, prompt: Crop, target: np.ndarray, K_target, prop: Proposal, crop: Crop, m: Matches,
+                sig: float):
+        """Grow the winner's mask to the whole object: SAM prompted with the winner's confident matches.
+
+        SAM often proposes one part of an object (a face of a box, one colour of a two-colour object); the
+        matches of the winner mark where the prompted object is.  Adopted when the new mask contains the
+        old one (>= 80 % of it), is at most ``refine_max_growth`` times larger, and its crop's criterion is
+        not lower.  Returns (box, mask, crop, matches, criterion) or None.
+        """
+        cfg = self.config
+        conf = m.confidence >= sig
+        if conf.sum() < 8:
+            conf = np.argsort(-m.confidence)[: min(len(m), 32)]
+        pts = crop.to_full(m.kpts1[conf])
+        if len(pts) < 4:
+            return None
+        old_area = max(float(prop.mask.sum()), 1.0)
+        bw, bh = prop.box[2] - prop.box[0], prop.box[3] - prop.box[1]
+        seeds = _clusters(pts, np.ones(len(pts)), 0.15 * max(bw, bh), 6)
+        if len(seeds) < 2:
+            return None
+        new = self.models.segmenter.segment(target, points=seeds, multimask=False)
+        area = float(new.mask.sum())
+        if area <= old_area * 1.05 or area > cfg.refine_max_growth * old_area:
+            return None
+        if (new.mask & prop.mask).sum() < 0.8 * old_area:
+            return None
+        c = make_crop(target, new.box, K=K_target, size=cfg.crop_size, mask=new.mask, enlarge=cfg.crop_enlarge,
+                      square=True)
+        m2 = self._match(prompt, c.image, c.mask)
+        crit_old = self.criterion_value(m)
+        crit = self.criterion_value(m2)
+        if crit < crit_old or len(m2) < len(m):
+            return None
+        return new.box.copy(), new.mask, c, m2, crit
 
     # ------------------------------------------------------------------------------------------ main
     def detect(self, prompt_image: np.ndarray, prompt_mask: np.ndarray | None, target_image: np.ndarray,
@@ -358,16 +468,24 @@ class Detector:
                 i = int(i)
                 m = self._match(prompt, crop(i).image, crop(i).mask)
                 cands[i] = (crop(i), m)
-                crit = float((m.confidence >= sig).sum()) / max(len(m), cfg.criterion_min_matches)
+                crit = self.criterion_value(m)
                 rows[i]["criterion"] = crit
                 rows[i]["num_matches"] = len(m)
                 if crit > best_crit:
                     best, best_crit, best_m = i, crit, m
         seconds["rerank"] = time.perf_counter() - t0
+        box, mask, wcrop = props[best].box.copy(), props[best].mask, crop(best)
+        if cfg.refine_mask and best_m is not None:
+            t0 = time.perf_counter()
+            ref = self._refine(prompt, target_image, K_target, props[best], wcrop, best_m, sig)
+            if ref is not None:
+                box, mask, wcrop, best_m, crit = ref
+                rows[best]["refined_box"] = [float(v) for v in box]
+                rows[best]["refined_criterion"] = crit
+            seconds["refine"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_all
-        det = Detection("ok", "", box=props[best].box.copy(), mask=props[best].mask, crop=crop(best),
-                        prompt_crop=prompt, matches=best_m, proposals=rows, chosen=best, score=best_crit,
-                        seconds=seconds, candidates=cands)
+        det = Detection("ok", "", box=box, mask=mask, crop=wcrop, prompt_crop=prompt, matches=best_m,
+                        proposals=rows, chosen=best, score=best_crit, seconds=seconds, candidates=cands)
         if cfg.mode == "full" and best_crit < cfg.min_criterion:
             det.status = "failed"
             det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -156,3 +157,63 @@ def test_default_models_with_detection(scene, tmp_path):
     entry = next(v for v in res.report["views"] if v["name"] == "999.png")
     assert entry["status"] == "failed" and entry["reason"]
     assert ev["rot_err_aligned_median"] < 2.0
+
+
+def _scene_pixels(img: np.ndarray) -> int:
+    """Pixels of the 3-D canvas (left of the GUI panel) that are not the white background."""
+    canvas = img[:, : int(img.shape[1] * 0.75)]
+    return int(np.sum(np.any(np.abs(canvas.astype(int) - 255) > 40, axis=2)))
+
+
+def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path):
+    """`reconstruct --viewer` in a real browser: after more views are registered the page shows more."""
+    from _browser import Browser, find_chromium
+
+    from popesfm.progress import CompositeObserver
+    from popesfm.viewer import LiveViewer, ViewerConfig
+
+    path = find_chromium()
+    if path is None:
+        pytest.skip("no chromium installed (Debian package `chromium`; `make test-sysdeps` installs it as root)")
+    try:
+        b = Browser(binary=path)
+    except (OSError, RuntimeError, TimeoutError) as exc:
+        pytest.skip(f"chromium at {path} does not start headless here: {exc}")
+    out = tmp_path / "run"
+    (out / "cache").mkdir(parents=True)  # the full run's matches: this test is about the viewer
+    shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
+    shots: list[tuple[int, int]] = []
+
+    class Shooter:
+        """Takes a screenshot when 2 views are registered, and at the end."""
+
+        def __init__(self, live):
+            self.live = live
+
+        def _shot(self, registered):
+            self.live.wait_until_idle(20)
+            time.sleep(1.5)
+            shots.append((registered, _scene_pixels(b.screenshot())))
+
+        def on_update(self, rec, report):
+            reg = report["totals"]["registered"]
+            if reg >= 2 and not shots:
+                self._shot(reg)
+
+        def on_finish(self, report):
+            self._shot(report["totals"]["registered"])
+
+    try:
+        with LiveViewer(port=0, config=ViewerConfig(update_interval_s=0.0), verbose=False) as live:
+            b.goto(live.url)
+            b.wait_for("document.body.innerText.includes('Progress')", timeout=30)
+            res = _run(scene, out, resume=True, observer=CompositeObserver(live, Shooter(live)))
+            b.wait_for(f"document.body.innerText.includes('{res.num_registered} / ')", timeout=30)
+            text = b.text()
+    finally:
+        b.close()
+    assert len(shots) == 2, shots
+    (r0, p0), (r1, p1) = shots
+    assert r1 > r0
+    assert p1 > 1.2 * p0 > 0, shots
+    assert "999.png" in text  # the per-view status list shows every view, the failed one too

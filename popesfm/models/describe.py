@@ -47,7 +47,7 @@ class DescriptorParams:
     lbp_radii: tuple[int, ...] = (1, 2)  # uniform LBP with 8 neighbours at these radii (texture)
     texture_weight: float = 0.5  # share of the texture part in the colour-texture cosine
     # sam-pool: a stand-alone crop is pasted with this longest side into an encoder canvas
-    sam_crop_long_side: int = 192
+    sam_crop_long_side: int = 128  # measured best of 128 / 640 (docs/benchmarks.md)
     # disk-pool: crops resized so that their longest side is this (rounded to a multiple of 16)
     disk_size: int = 256
     # dinov2
@@ -293,8 +293,6 @@ _LOCK = threading.Lock()
 
 def load_disk(device: str = "cpu", allow_download: bool = False):
     """kornia DISK with the weights of registry key ``lightglue-disk/disk`` (cached per device)."""
-    import torch
-
     path = _weights.resolve("lightglue-disk/disk", allow_download=allow_download)
     key = (str(path), device)
     with _LOCK:

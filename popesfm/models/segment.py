@@ -13,8 +13,9 @@ Backends (pick by name, ``ModelConfig.segmenter`` / ``--segmenter``):
 Every backend shares one implementation (:class:`SamSegmenter`): the image is encoded once and the
 embedding cached (keyed by a hash of the pixels), prompts are decoded in batches, and automatic proposals
 use our own grid generator (filtering on the decoder's low-resolution logits, box NMS, and upsampling
-only the masks that survive), which is several times cheaper on a CPU than the reference
-``SamAutomaticMaskGenerator`` that upsamples every candidate mask to full resolution.
+only the masks that survive), which is cheaper on a CPU than the reference ``SamAutomaticMaskGenerator``
+(it upsamples every candidate mask to full resolution). Defaults and their LM-O recall / cost:
+docs/benchmarks.md, "Segmentation proposals".
 
 Coordinates: points and boxes are in COLMAP pixel coordinates (top-left image corner = (0, 0), centre of
 the top-left pixel = (0.5, 0.5)); SAM itself expects pixel indices (centres at integers) and the
@@ -49,17 +50,17 @@ class SegmenterParams:
     """
 
     points_per_side: int = 12  # the automatic prompt grid is points_per_side x points_per_side
-    points_per_batch: int = 16  # prompts decoded together (16 is the fastest per prompt on a CPU)
-    pred_iou_thresh: float = 0.80  # keep masks whose predicted IoU is at least this
-    stability_score_thresh: float = 0.85  # keep masks whose stability score is at least this
+    points_per_batch: int = 16  # prompts decoded together
+    pred_iou_thresh: float = 0.6  # keep masks whose predicted IoU is at least this (SAM: 0.88)
+    stability_score_thresh: float = 0.7  # keep masks whose stability score is at least this (SAM: 0.95)
     stability_score_offset: float = 1.0  # logit offset of the stability score (as SAM)
     box_nms_thresh: float = 0.7  # box IoU above which the lower-scoring proposal is dropped
     min_area: int = 100  # proposals smaller than this (pixels of the input image) are dropped
     max_area_frac: float = 0.9  # proposals covering more than this fraction of the image are dropped
-    max_proposals: int = 60  # at most this many proposals, best predicted IoU first
+    max_proposals: int = 200  # at most this many proposals, best predicted IoU first
     multimask: bool = True  # decode SAM's three ambiguity masks per grid point (else its single mask)
     crop_embedding: bool = True  # decode only over the embedding cells covering the image (not padding)
-    input_long_side: int = 1024  # the image's longest side is resized to this (<= 1024) inside the padded
+    input_long_side: int = 512  # the image's longest side is resized to this (<= 1024) inside the padded
     # 1024x1024 encoder input; below 1024 the decoder (whose cost grows with the covered cells) is cheaper
     skip_covered: bool = False  # skip grid points already inside a kept mask (coarse points first)
     embedding_cache: int = 4  # image embeddings kept in memory (LRU)
