@@ -104,6 +104,7 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
 
     # OpenMP's default busy-wait makes small networks 10-30x slower on a busy CPU (measured); set before torch loads.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    os.environ.setdefault("GLOG_minloglevel", "1")  # COLMAP's info lines would drown the progress display
 
     signal.signal(signal.SIGTERM, _sigterm)
     try:
@@ -266,8 +267,8 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     apply_cli_overrides(cfg, overrides)
     recon = root / "recon"
     live = None
-    resume = (recon / "report.json").is_file()
-    if resume and json.loads((recon / "report.json").read_text()).get("finished"):
+    resume = recon.is_dir() and any(recon.iterdir())  # continue (or reuse) what an earlier demo left
+    if (recon / "report.json").is_file() and json.loads((recon / "report.json").read_text()).get("finished"):
         click.echo(f"reusing the finished reconstruction in {recon} (delete it to run again)")
         from .sfm.state import load_output
 

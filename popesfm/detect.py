@@ -74,7 +74,7 @@ class DetectConfig:
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
     top_k: int = 3  # proposals re-ranked by matching (paper: 3)
-    criterion: str = "auto"  # "fraction" (paper) | "count" | "auto" = CRITERION[matcher] (see the module docstring)
+    criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "auto" = CRITERION[matcher] (module docstring)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
     criterion_min_matches: int = 20  # denominator floor of the "fraction" criterion
     min_criterion: float = 0.0  # best criterion below this -> status "failed" (no proposal resembles the prompt)
@@ -232,13 +232,17 @@ class Detector:
 
     def criterion_value(self, m: Matches) -> float:
         """Re-rank criterion of one crop's matches: "fraction" = share of matches with confidence >= sigma
-        (denominator at least ``criterion_min_matches``), "count" = their number."""
-        n_conf = float((m.confidence >= self.sigma).sum())
+        (denominator at least ``criterion_min_matches``), "count" = their number, "sum" = the sum of their
+        confidences."""
+        keep = m.confidence >= self.sigma
+        n_conf = float(keep.sum())
         if self.criterion == "count":
             return n_conf
+        if self.criterion == "sum":
+            return float(m.confidence[keep].sum())
         if self.criterion == "fraction":
             return n_conf / max(len(m), self.config.criterion_min_matches)
-        raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | auto)")
+        raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | sum | auto)")
 
     # ------------------------------------------------------------------------------------------ prompt
     def prepare_prompt(self, prompt_image: np.ndarray, K_prompt: np.ndarray | None,

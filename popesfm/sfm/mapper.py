@@ -58,6 +58,7 @@ class MapperConfig:
     """Constants of the incremental mapper (all overridable: ``--set mapper.KEY=VALUE``)."""
 
     num_neighbors: int = 5  # each view is matched to its k most similar views (+ the prompt)
+    sequential_neighbors: int = 1  # ... and to its neighbours in file order (0 = off)
     crop_size: int = 640  # longer side of the object crops the matcher sees
     crop_enlarge: float = 1.3  # crop = object box enlarged by this factor
     cell_size: float = 2.0  # keypoint quantisation cell (px) for track building
@@ -416,7 +417,8 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
     if descs is not None:
         full = np.zeros((len(run.all), descs.shape[1]), np.float32)
         full[active] = descs
-    sub_pairs = select_pairs(len(active), None if descs is None else descs, k, prompt_index=0)
+    sub_pairs = select_pairs(len(active), None if descs is None else descs, k, prompt_index=0,
+                             sequential=mc.sequential_neighbors)
     pairs = [(active[a], active[b]) for a, b in sub_pairs]
     out: dict[tuple[int, int], Any] = {}
     matcher = None

@@ -16,11 +16,12 @@ from .views import View
 
 
 def select_pairs(num_views: int, descriptors: np.ndarray | None, k: int,
-                 prompt_index: int | None = None) -> list[tuple[int, int]]:
+                 prompt_index: int | None = None, sequential: int = 0) -> list[tuple[int, int]]:
     """Pairs (i, j), i < j, over ``num_views`` items (the prompt included, at ``prompt_index``).
 
     The prompt is paired with every view; each view with its ``k`` nearest views by descriptor cosine
-    similarity (or, without descriptors, its ``k`` neighbours in file order, for sequential captures).
+    similarity (or, without descriptors, its ``k`` neighbours in file order), plus its ``sequential``
+    neighbours in file order on each side (photos of one object are usually taken walking around it).
     """
     pairs: set[tuple[int, int]] = set()
     views = [i for i in range(num_views) if i != prompt_index]
@@ -29,6 +30,10 @@ def select_pairs(num_views: int, descriptors: np.ndarray | None, k: int,
             pairs.add((min(prompt_index, v), max(prompt_index, v)))
     if len(views) < 2 or k <= 0:
         return sorted(pairs)
+    for a in range(len(views)):
+        for d in range(1, sequential + 1):
+            if a + d < len(views):
+                pairs.add((views[a], views[a + d]))
     if descriptors is not None:
         D = np.asarray(descriptors, dtype=np.float64)[views]
         D = D / np.maximum(np.linalg.norm(D, axis=1, keepdims=True), 1e-12)
