@@ -29,10 +29,11 @@ Coordinates: boxes, masks and keypoints are in each image's own pixels (COLMAP c
 carry their intrinsics (``Crop.K``), so the matches of the chosen crop give the relative pose directly
 (a crop does not change the camera's pose).
 
-``sigma`` per matcher (:data:`SIGMA`): each backend's confidence has its own scale (see
-:mod:`popesfm.models.match`).  LoFTR's 0.9 is the paper's; the others were set on the synthetic scenes and
-LM-O (``pipelines/lmo.py --calibrate-sigma``) to the value whose re-rank picks the true object most
-often; see docs/benchmarks.md.
+``criterion`` and ``sigma`` per matcher (:data:`CRITERION`, :data:`SIGMA`): each backend's confidence has
+its own scale (see :mod:`popesfm.models.match`).  LoFTR's fraction at 0.9 is the paper's; for XFeat* (the
+default) the sum of the match confidences was the criterion that picked the right crop (see the comment at
+:data:`CRITERION` and docs/benchmarks.md); the other backends keep the paper's fraction with sigma 0.8 (sift
+0.3), not calibrated.
 """
 from __future__ import annotations
 
@@ -48,14 +49,24 @@ from .types import Crop, Matches, Proposal
 
 __all__ = ["DetectConfig", "Detection", "Detector", "SIGMA", "DetectionError"]
 
-# Confidence threshold of the re-rank criterion per matcher (see the module docstring).
+# Re-rank criterion and its confidence threshold per matcher (see the module docstring).  The paper's
+# criterion is the *fraction* of matches with confidence >= sigma (0.9 for LoFTR).  Calibrated on LM-O pairs
+# (prompt vs the GT crop and vs the other annotated objects' crops of the same frame, a pair draw disjoint
+# from the benchmark's): for XFeat* the fraction is not discriminative (its refinement confidences lie in
+# 0.25-0.6 for right and wrong crops alike: 0.2-0.55 accuracy for every sigma) while the *sum* of the
+# confidences picks the right crop in 29/29 pairs (count at sigma 0.28: 0.97).
+CRITERION: dict[str, str] = {
+    "loftr": "fraction",  # the paper's
+    "loftr-indoor": "fraction",
+    "xfeat-star": "sum",
+}
 SIGMA: dict[str, float] = {
     "loftr": 0.9,  # the paper's value
     "loftr-indoor": 0.9,
     "lightglue-disk": 0.8,
     "lightglue-aliked": 0.8,
     "xfeat": 0.8,
-    "xfeat-star": 0.9,
+    "xfeat-star": 0.0,  # every returned match (the backend already drops confidences <= 0.25)
     "sift": 0.3,
 }
 MODES = ("full", "global-only", "whole-image")

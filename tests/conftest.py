@@ -15,3 +15,19 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"real evaluation data not found at {SHARED_DATA}")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """One headless chromium for the browser tests (skipped, with the reason, when there is none)."""
+    from _browser import Browser, find_chromium
+
+    path = find_chromium()
+    if path is None:
+        pytest.skip("no chromium installed (Debian package `chromium`; `make test-sysdeps` installs it as root)")
+    try:
+        b = Browser(binary=path)
+    except (OSError, RuntimeError, TimeoutError) as exc:
+        pytest.skip(f"chromium at {path} does not start headless here: {exc}")
+    yield b
+    b.close()

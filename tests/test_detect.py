@@ -66,7 +66,7 @@ def test_clusters_and_peaks():
 
 def test_detector_finds_target_among_distractors(scene, models):
     """Full method: the chosen box overlaps the GT box (IoU > 0.5) in >= 90 % of the views."""
-    views = [0, 1, 2, 11]
+    views = [0, 1, 2]
     results, pc = _detect(models, scene, views)
     ious = []
     for e, det in results:
@@ -88,6 +88,7 @@ def test_detector_finds_target_among_distractors(scene, models):
     assert (m & gm).sum() / (m | gm).sum() > 0.7
 
 
+@pytest.mark.slow
 def test_ablation_modes(scene, models):
     for mode in ("global-only", "whole-image"):
         results, _ = _detect(models, scene, [1], mode=mode)

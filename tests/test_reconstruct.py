@@ -165,20 +165,12 @@ def _scene_pixels(img: np.ndarray) -> int:
     return int(np.sum(np.any(np.abs(canvas.astype(int) - 255) > 40, axis=2)))
 
 
-def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path):
+def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browser):
     """`reconstruct --viewer` in a real browser: after more views are registered the page shows more."""
-    from _browser import Browser, find_chromium
-
     from popesfm.progress import CompositeObserver
     from popesfm.viewer import LiveViewer, ViewerConfig
 
-    path = find_chromium()
-    if path is None:
-        pytest.skip("no chromium installed (Debian package `chromium`; `make test-sysdeps` installs it as root)")
-    try:
-        b = Browser(binary=path)
-    except (OSError, RuntimeError, TimeoutError) as exc:
-        pytest.skip(f"chromium at {path} does not start headless here: {exc}")
+    b = browser
     out = tmp_path / "run"
     (out / "cache").mkdir(parents=True)  # the full run's matches: this test is about the viewer
     shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
@@ -203,15 +195,12 @@ def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path):
         def on_finish(self, report):
             self._shot(report["totals"]["registered"])
 
-    try:
-        with LiveViewer(port=0, config=ViewerConfig(update_interval_s=0.0), verbose=False) as live:
-            b.goto(live.url)
-            b.wait_for("document.body.innerText.includes('Progress')", timeout=30)
-            res = _run(scene, out, resume=True, observer=CompositeObserver(live, Shooter(live)))
-            b.wait_for(f"document.body.innerText.includes('{res.num_registered} / ')", timeout=30)
-            text = b.text()
-    finally:
-        b.close()
+    with LiveViewer(port=0, config=ViewerConfig(update_interval_s=0.0), verbose=False) as live:
+        b.goto(live.url)
+        b.wait_for("document.body.innerText.includes('Progress')", timeout=30)
+        res = _run(scene, out, resume=True, observer=CompositeObserver(live, Shooter(live)))
+        b.wait_for(f"document.body.innerText.includes('{res.num_registered} / ')", timeout=30)
+        text = b.text()
     assert len(shots) == 2, shots
     (r0, p0), (r1, p1) = shots
     assert r1 > r0

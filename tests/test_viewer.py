@@ -24,7 +24,7 @@ from popesfm.viewer import (LiveViewer, ObserverProtocol, ReconstructionObserver
                             camera_views_from_reconstruction, filter_points, overlay_mask,
                             points_from_reconstruction, view_output, world_from_cam, wxyz_from_matrix)
 
-from _browser import Browser, count_color, find_chromium
+from _browser import count_color
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H, F = 320, 240, 300.0
@@ -229,20 +229,6 @@ def test_view_cli_rejects_a_folder_that_is_not_an_output(tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- browser --
-@pytest.fixture(scope="module")
-def browser():
-    """One headless chromium for the browser tests (skipped, with the reason, when there is none)."""
-    path = find_chromium()
-    if path is None:
-        pytest.skip("no chromium installed (Debian package `chromium`; `make test-sysdeps` installs it as root)")
-    try:
-        b = Browser(binary=path)
-    except (OSError, RuntimeError, TimeoutError) as exc:
-        pytest.skip(f"chromium at {path} does not start headless here: {exc}")
-    yield b
-    b.close()
-
-
 def _red(img: np.ndarray) -> int:
     return count_color(img, RED, tol=70)
 

@@ -590,7 +590,7 @@ def _failure_reason(run: _Run, v: View) -> str:
         pts2, pts3 = [], []
         img = run.rec.image(v.image_id)
         for idx, p2 in enumerate(img.points2D):
-            for c in run.cache.correspondence_graph.find_correspondences(v.image_id, idx):
+            for c in run.cache.correspondence_graph.extract_correspondences(v.image_id, idx):
                 other = run.rec.image(c.image_id)
                 if not other.has_pose:
                     continue
@@ -769,8 +769,8 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     _global_refine(run, opts, tri) if run.rec.num_reg_images() > 2 else None
     _finalise_failures(run)
     run.stage("write")
+    _write_ply(run)  # extracts the points' colours first, so the model below carries them too
     write_model_atomic(run.rec, layout.sparse)
-    _write_ply(run)
     run.stage("done")
     run.write_report(finished=True)
     if observer is not None:
