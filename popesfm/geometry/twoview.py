@@ -198,13 +198,19 @@ def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.nda
         x0[:, 0:1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
         x1[:, 0:1] * P1[2] - P1[0], x1[:, 1:2] * P1[2] - P1[1],
     ], axis=1)  # (N, 4, 4)
-    _, _, Vt = np.linalg.svd(A)
-    Xh = Vt[:, -1, :]
+    finite = np.all(np.isfinite(A), axis=(1, 2))
+    Xh = np.zeros((n, 4))
+    if finite.any():
+        try:
+            _, _, Vt = np.linalg.svd(A[finite])
+            Xh[finite] = Vt[:, -1, :]
+        except np.linalg.LinAlgError:
+            finite[:] = False
     w = Xh[:, 3]
     w = np.where(np.abs(w) < 1e-12, 1e-12, w)
     X0 = Xh[:, :3] / w[:, None]
     X1 = X0 @ R.T + np.asarray(t, np.float64).reshape(3)
-    valid = (X0[:, 2] > 0) & (X1[:, 2] > 0) & (np.abs(Xh[:, 3]) > 1e-12)
+    valid = finite & (X0[:, 2] > 0) & (X1[:, 2] > 0) & (np.abs(Xh[:, 3]) > 1e-12)
     C1 = -R.T @ np.asarray(t, np.float64).reshape(3)
     r0 = X0
     r1 = X0 - C1
@@ -423,6 +429,15 @@ def _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, max_error_px: float) -> fl
 # entry point
 # ---------------------------------------------------------------------------------------------------
 
+def _guard(fn):
+    """Run one model fit; numerical breakdowns on degenerate input (NaN, SVD failure) mean "no model"."""
+    try:
+        with np.errstate(all="ignore"):
+            return fn()
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+        return None
+
+
 def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
                   config: TwoViewConfig | None = None,
                   image_sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None)) -> TwoViewResult:
@@ -460,7 +475,7 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         return done(TwoViewResult("failed", f"too few matches: {int(finite.sum())} (need {max(cfg.min_matches, 5)})"))
 
     support: dict[str, int] = {}
-    ess = _essential(kpts0, kpts1, K0, K1, cfg, image_sizes)
+    ess = _guard(lambda: _essential(kpts0, kpts1, K0, K1, cfg, image_sizes))
     if ess is not None:
         R_e, t_e, m_e = ess
         support["essential"] = int(m_e.sum())
@@ -476,7 +491,7 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         model, R, t, mask = "essential", R_e, t_e, m_e
 
     if cfg.detect_degenerate:
-        rot = _rotation_model(kpts0, kpts1, K0, K1, cfg)
+        rot = _guard(lambda: _rotation_model(kpts0, kpts1, K0, K1, cfg))
         if rot is not None:
             support["rotation"] = int(rot[1].sum())
             n_e, n_r = support["essential"], support["rotation"]
@@ -484,7 +499,7 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
             if n_r >= 5 and (small_parallax or n_r >= cfg.max_rot_inlier_ratio * n_e):
                 model, R, t, mask = "rotation", rot[0], np.zeros(3), rot[1]
         if model == "essential":
-            hom = _homography_pose(kpts0, kpts1, K0, K1, cfg)
+            hom = _guard(lambda: _homography_pose(kpts0, kpts1, K0, K1, cfg))
             if hom is not None:
                 support["homography"] = hom[3]
                 if hom[3] > cfg.max_h_inlier_ratio * support["essential"] and np.linalg.norm(hom[1]) > 0:
@@ -495,7 +510,8 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         return done(TwoViewResult("failed", "no geometric model could be fitted to the matches", support=support))
 
     ninl = int(mask.sum())
-    sigma = _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, cfg.max_error_px)
+    sigma = _guard(lambda: _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, cfg.max_error_px))
+    sigma = float("inf") if sigma is None else sigma
     res = TwoViewResult("ok", "", R=R, t=t, inlier_mask=mask, num_inliers=ninl, model=model,
                         tri_angle_deg=tri, rot_sigma_deg=sigma, support=support)
     if ninl < cfg.min_inliers:
