@@ -355,6 +355,8 @@ def _homography_pose(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarr
         return None
     R = np.asarray(pose.rotation.matrix(), np.float64)
     t = np.asarray(pose.translation, np.float64).reshape(3)
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None
     if np.linalg.norm(t) < 1e-9:
         return R, np.zeros(3), hmask, nH
     t = t / np.linalg.norm(t)
@@ -470,9 +472,21 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
             res.inlier_mask = np.zeros(n, bool)
         return res
 
+    if cfg.estimator not in ("pycolmap", "magsac", "ransac"):
+        raise ValueError(f"unknown two-view estimator {cfg.estimator!r} (pycolmap | magsac | ransac)")
+    if not (np.all(np.isfinite(K0)) and np.all(np.isfinite(K1))) or K0.shape != (3, 3) or K1.shape != (3, 3):
+        raise ValueError("K0 and K1 must be finite 3x3 matrices")
     finite = np.all(np.isfinite(kpts0), axis=1) & np.all(np.isfinite(kpts1), axis=1)
     if n < max(cfg.min_matches, 5) or finite.sum() < max(cfg.min_matches, 5):
         return done(TwoViewResult("failed", f"too few matches: {int(finite.sum())} (need {max(cfg.min_matches, 5)})"))
+    if not finite.all():  # estimate on the finite correspondences, report the mask over all of them
+        sub = relative_pose(kpts0[finite], kpts1[finite], K0, K1, cfg, image_sizes)
+        full = np.zeros(n, bool)
+        full[finite] = sub.inlier_mask
+        sub.inlier_mask = full
+        sub.num_matches = n
+        sub.seconds = time.perf_counter() - t_start
+        return sub
 
     support: dict[str, int] = {}
     ess = _guard(lambda: _essential(kpts0, kpts1, K0, K1, cfg, image_sizes))
