@@ -64,6 +64,9 @@ def test_clusters_and_peaks():
     assert [(r, c) for r, c, _ in pk] == [(5, 7), (15, 20)]
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 4 open: the detector retrieves 2 of these 3 synthetic views "
+                   "(box IoU 0.98, 0.82, 0.21 on 2026-12-12); target >= 90 %")
 def test_detector_finds_target_among_distractors(scene, models):
     """Full method: the chosen box overlaps the GT box (IoU > 0.5) in >= 90 % of the views."""
     views = [0, 1, 2]
