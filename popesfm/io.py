@@ -93,7 +93,10 @@ def load_image(path: Path | str, with_alpha: bool = False):
                 arr = np.asarray(im.convert("RGB"))
     except UnidentifiedImageError:
         raise ImageError(f"not an image (or an unsupported format): {path}") from None
-    except (OSError, SyntaxError, ValueError) as exc:
+    except Image.DecompressionBombError:
+        raise ImageError(f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
+                         f"corrupt, or downscale it first): {path}") from None
+    except (OSError, SyntaxError, ValueError, EOFError, MemoryError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ImageError(f"cannot read image {path}: {msg}") from None
     arr = _to_rgb_uint8(arr)
@@ -114,7 +117,7 @@ def image_size(path: Path | str) -> tuple[int, int]:
         with Image.open(path) as im:
             w, h = im.size
             orient = im.getexif().get(0x0112, 1)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError):
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, Image.DecompressionBombError):
         raise ImageError(f"not an image or unreadable: {path}") from None
     return (h, w) if orient in (5, 6, 7, 8) else (w, h)
 
