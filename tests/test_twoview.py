@@ -131,3 +131,20 @@ def test_scale_from_box():
     assert np.allclose(tm2, t_true, atol=1e-6)
     with pytest.raises(ValueError):
         scale_from_box(R, t_true, K, box(K, c0), K, box(K, c1))
+
+
+def test_degenerate_inputs_never_raise():
+    rng = np.random.default_rng(5)
+    p0, p1, R, _ = _scene(rng, 15, [1.0, 0, 0.2], n=60)
+    p0[:5] = np.nan  # non-finite correspondences are ignored, the mask still covers all of them
+    res = relative_pose(p0, p1, K0, K1)
+    assert res.ok and res.inlier_mask.shape == (60,) and not res.inlier_mask[:5].any()
+    assert rotation_angle_deg(res.R.T @ R) < 0.5
+    # all points identical, or all on one line: a failed status, no exception
+    same = np.tile([[320.0, 240.0]], (30, 1))
+    assert relative_pose(same, same, K0, K1).status in ("ok", "failed")
+    line = np.c_[np.linspace(0, 600, 40), np.full(40, 200.0)]
+    r = relative_pose(line, line + [5, 0], K0, K1)
+    assert r.status in ("ok", "failed")
+    with pytest.raises(ValueError):
+        relative_pose(p0, p1, K0, K1, TwoViewConfig(estimator="nope"))
