@@ -8,8 +8,9 @@ Keypoints, boxes and K follow the COLMAP pixel convention.
 
 Pipeline: :class:`popesfm.detect.Detector` finds the object in the target (proposals -> crops -> global
 retrieval -> re-rank by confident matches), then :func:`popesfm.geometry.twoview.relative_pose` estimates
-the relative pose from the winning crop's matches, mapped back to each image's own pixels (the prompt as
-given, the full target), with both images' K.  Whatever goes wrong (unreadable image, bad K, no proposal,
+the relative pose from the winning crop's matches in the crops' pixels with the crops' K (the prompt
+resized to ``detect.prompt_size``, the target crop of ``detect.crop_size``); the matches are reported in
+each image's own pixels (the prompt as given, the full target).  Whatever goes wrong (unreadable image, bad K, no proposal,
 too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
 missing model weight (:class:`popesfm.models.weights.MissingWeightsError`, raised by :func:`load_models`).
 """
@@ -224,13 +225,15 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     if not det.ok:
         return out("failed", det.reason)
     m = det.matches if det.matches is not None else Matches.empty()
-    # back to each image's own pixels: the prompt as given, the full target
-    k0 = det.prompt_crop.to_full(m.kpts0)
-    k1 = det.crop.to_full(m.kpts1)
-    res.matches = Matches(k0, k1, m.confidence)
-    res.num_matches = len(m)
+    # The pose is estimated in the matching crops' pixels with the crops' K (a crop does not change the
+    # camera's pose): both sides then have similar scales and ``twoview.max_error_px`` means crop pixels.
+    Kp_c = det.prompt_crop.K if det.prompt_crop.K is not None else Kp
+    Kt_c = det.crop.K if det.crop.K is not None else Kt
     t0 = time.perf_counter()
-    tv = relative_pose(k0, k1, Kp, Kt, cfg.twoview)
+    tv = relative_pose(m.kpts0, m.kpts1, Kp_c, Kt_c, cfg.twoview)
+    # matches reported in each image's own pixels: the prompt as given, the full target
+    res.matches = Matches(det.prompt_crop.to_full(m.kpts0), det.crop.to_full(m.kpts1), m.confidence)
+    res.num_matches = len(m)
     seconds["pose"] = time.perf_counter() - t0
     res.inliers = tv.inlier_mask
     res.num_inliers = tv.num_inliers

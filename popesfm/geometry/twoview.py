@@ -44,7 +44,7 @@ __all__ = [
 class TwoViewConfig:
     """Constants of :func:`relative_pose` (all overridable with ``--set twoview.KEY=VALUE``)."""
 
-    estimator: str = "pycolmap"  # essential-matrix estimator: "pycolmap" (LO-RANSAC) | "magsac" | "ransac" (OpenCV)
+    estimator: str = "magsac"  # essential-matrix estimator: "magsac" (OpenCV USAC MAGSAC++) | "ransac" | "pycolmap" (LO-RANSAC)
     max_error_px: float = 2.0  # inlier threshold (pixels; Sampson / reprojection error)
     confidence: float = 0.9999
     max_iters: int = 10000
@@ -53,8 +53,9 @@ class TwoViewConfig:
     seed: int = 0  # RANSAC seed (fixed: repeatable results)
     # Degeneracy handling.
     detect_degenerate: bool = True  # fit rotation-only and homography models and choose like COLMAP
-    min_tri_angle_deg: float = 1.0  # median triangulation angle below this -> rotation-only model
-    max_rot_inlier_ratio: float = 0.9  # rotation inliers >= this * essential inliers -> rotation-only model
+    min_tri_angle_deg: float = 1.0  # median triangulation angle below this (and the rotation explaining
+    # max_h_inlier_ratio of the essential inliers) -> rotation-only model
+    max_rot_inlier_ratio: float = 1.1  # rotation inliers >= this * essential inliers -> rotation-only model
     max_h_inlier_ratio: float = 0.8  # homography inliers > this * essential inliers -> try the planar pose
     # Calibrated failure (a pose is only claimed when the evidence supports it).
     min_matches: int = 15
@@ -509,7 +510,9 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         if rot is not None:
             support["rotation"] = int(rot[1].sum())
             n_e, n_r = support["essential"], support["rotation"]
-            small_parallax = ess is None or tri < cfg.min_tri_angle_deg
+            # like COLMAP's panoramic case: the rotation explains (nearly) every essential inlier and the
+            # parallax is small, or it explains clearly more matches than the essential matrix
+            small_parallax = ess is None or (tri < cfg.min_tri_angle_deg and n_r >= cfg.max_h_inlier_ratio * n_e)
             if n_r >= 5 and (small_parallax or n_r >= cfg.max_rot_inlier_ratio * n_e):
                 model, R, t, mask = "rotation", rot[0], np.zeros(3), rot[1]
         if model == "essential":
