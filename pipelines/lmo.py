@@ -235,6 +235,14 @@ def _fmt(x, nd=2):
 def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
     lines = []
     by_m = {m: [r for r in rows if r["method"] == m] for m in methods}
+    # "any answer": the estimate whatever its status (a failed detection still counts 90 deg): what the
+    # calibrated failure costs in median / accuracy and gains in precision
+    for m in ("full", "oracle-crop"):
+        if m in by_m:
+            name = f"{m}, any answer"
+            by_m[name] = [{**r, "err": r["err_unfiltered"], "status": "ok" if r["R"] is not None else "failed"}
+                          for r in by_m[m]]
+            methods = list(methods) + [name]
     lines.append(f"**{protocol} protocol**, {len(by_m[methods[0]])} pairs")
     lines.append("")
     lines.append("| method | median ° | Acc10 | Acc15 | Acc30 | ok | ok within 30° | retrieval | s/pair |")
@@ -268,7 +276,7 @@ def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
             cells.append("–" if s["n"] == 0 else f"{s['median']:.1f} / {s['acc15']:.2f} / {s['acc30']:.2f}")
         lines.append(f"| {obj} {name} | " + " | ".join(cells) + " |")
     lines.append("")
-    stage_rows = [m for m in methods if m != "identity"]
+    stage_rows = [m for m in methods if m != "identity" and "any answer" not in m]
     if stage_rows:
         names = sorted({k for m in stage_rows for k in summarize(by_m[m]).get("stages", {})})
         lines.append("Seconds per stage (mean per pair):")

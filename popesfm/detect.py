@@ -17,10 +17,11 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    (512) with the crop's intrinsics (:func:`popesfm.crop.make_crop`).
 4. **Global retrieval**: cosine similarity of the prompt's global descriptor with each proposal's; the
    ``top_k`` (3) best go on.
-5. **Hierarchical re-rank**: the prompt is matched against each of the top-K crops; criterion = fraction of
-   the matches whose confidence is at least ``sigma`` (the denominator is at least
-   ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.
-   ``mode="global-only"`` skips this step (top-1 of the retrieval, the paper's ablation row).
+5. **Hierarchical re-rank**: the prompt is matched against each of the top-K crops; the paper's criterion
+   is the fraction of the matches whose confidence is at least ``sigma`` (here the denominator is at least
+   ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.  The
+   criterion is chosen per matcher (see below).  ``mode="global-only"`` skips this step (top-1 of the
+   retrieval, the paper's ablation row).
 
 ``mode="whole-image"`` skips detection entirely: the prompt is matched against the whole target (the
 paper's "LoFTR" baseline row); the returned box is the extent of the matched target keypoints.
@@ -31,9 +32,12 @@ carry their intrinsics (``Crop.K``), so the matches of the chosen crop give the 
 
 ``criterion`` and ``sigma`` per matcher (:data:`CRITERION`, :data:`SIGMA`): each backend's confidence has
 its own scale (see :mod:`popesfm.models.match`).  LoFTR's fraction at 0.9 is the paper's; for XFeat* (the
-default) the sum of the match confidences was the criterion that picked the right crop (see the comment at
-:data:`CRITERION` and docs/benchmarks.md); the other backends keep the paper's fraction with sigma 0.8 (sift
-0.3), not calibrated.
+default) the fraction was not discriminative and the re-rank counts geometrically verified matches
+(``criterion="inliers"``: fundamental-matrix inliers), see the comment at :data:`CRITERION` and
+docs/benchmarks.md; the other backends keep the paper's fraction with sigma 0.8 (sift 0.3), not calibrated.
+
+After the re-rank the winner's mask may be grown (``refine_mask``): SAM prompted with the winner's
+confident matches, adopted only when the new mask contains the old one and verifies at least as well.
 """
 from __future__ import annotations
 
@@ -50,15 +54,16 @@ from .types import Crop, Matches, Proposal
 __all__ = ["DetectConfig", "Detection", "Detector", "SIGMA", "DetectionError"]
 
 # Re-rank criterion and its confidence threshold per matcher (see the module docstring).  The paper's
-# criterion is the *fraction* of matches with confidence >= sigma (0.9 for LoFTR).  Calibrated on LM-O pairs
-# (prompt vs the GT crop and vs the other annotated objects' crops of the same frame, a pair draw disjoint
-# from the benchmark's): for XFeat* the fraction is not discriminative (its refinement confidences lie in
-# 0.25-0.6 for right and wrong crops alike: 0.2-0.55 accuracy for every sigma) while the *sum* of the
-# confidences picks the right crop in 29/29 pairs (count at sigma 0.28: 0.97).
+# criterion is the *fraction* of matches with confidence >= sigma (0.9 for LoFTR).  Calibrated for XFeat* on
+# LM-O pairs of a draw disjoint from the benchmark's (pipelines/lmo.py; docs/benchmarks.md): the fraction is
+# not discriminative (XFeat*'s refinement confidences lie in 0.25-0.6 for right and wrong crops alike; 0.2-0.55
+# accuracy against other objects' crops for every sigma); against the detector's real top-K candidates the
+# number of fundamental-matrix inliers picked the right crop most often (top-5: 0.46 of all pairs, sum of
+# confidences 0.41, number of matches 0.42, fraction <= 0.33).
 CRITERION: dict[str, str] = {
     "loftr": "fraction",  # the paper's
     "loftr-indoor": "fraction",
-    "xfeat-star": "sum",
+    "xfeat-star": "inliers",
 }
 SIGMA: dict[str, float] = {
     "loftr": 0.9,  # the paper's value
@@ -66,7 +71,7 @@ SIGMA: dict[str, float] = {
     "lightglue-disk": 0.8,
     "lightglue-aliked": 0.8,
     "xfeat": 0.8,
-    "xfeat-star": 0.0,  # every returned match (the backend already drops confidences <= 0.25)
+    "xfeat-star": 0.0,  # (unused by "inliers") every returned match; the backend drops confidences <= 0.25
     "sift": 0.3,
 }
 MODES = ("full", "global-only", "whole-image")
@@ -84,13 +89,14 @@ class DetectConfig:
     crop_enlarge: float = 1.3  # proposal box enlargement before cropping (paper: 30 %)
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
-    top_k: int = 3  # proposals re-ranked by matching (paper: 3)
-    criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "auto" = CRITERION[matcher] (module docstring)
+    top_k: int = 5  # proposals re-ranked by matching (paper: 3; 5 measured better with the offline descriptor)
+    criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "inliers" | "auto" = CRITERION[matcher]
+    verify_error_px: float = 2.0  # fundamental-matrix inlier threshold of the "inliers" criterion (crop pixels)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
     criterion_min_matches: int = 20  # denominator floor of the "fraction" criterion
     min_criterion: float = 0.0  # best criterion below this -> status "failed" (no proposal resembles the prompt)
     # proposals
-    proposals: str = "guided"  # "guided" (matches + feature similarity + coarse grid) | "grid" (automatic)
+    proposals: str = "guided"  # "guided" (colour peaks + match clusters [+ features, grid]) | "grid" (automatic)
     guide_colour: bool = True  # point prompts at peaks of the prompt's colour-histogram back-projection
     guide_matches: bool = True  # point prompts at clusters of the prompt's whole-frame matches
     guide_prompt_size: int = 160  # the prompt's longer side for the whole-frame guide matching
@@ -213,6 +219,18 @@ def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarra
     return np.array([[(c + 0.5) * sx, (r + 0.5) * sy] for r, c, v in pk if v > 0]).reshape(-1, 2)
 
 
+def _f_inliers(m: Matches, error_px: float) -> int:
+    """Matches consistent with one fundamental matrix (MAGSAC++, seeded); 0 for fewer than 8 matches."""
+    if len(m) < 8:
+        return 0
+    cv2.setRNGSeed(0)
+    try:
+        F, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, float(error_px), 0.999, 2000)
+    except cv2.error:
+        return 0
+    return 0 if inl is None else int(inl.sum())
+
+
 class Detector:
     """POPE's open-world detector, holding the models (loaded once, reused for every call).
 
@@ -244,7 +262,10 @@ class Detector:
     def criterion_value(self, m: Matches) -> float:
         """Re-rank criterion of one crop's matches: "fraction" = share of matches with confidence >= sigma
         (denominator at least ``criterion_min_matches``), "count" = their number, "sum" = the sum of their
-        confidences."""
+        confidences, "inliers" = the number of matches consistent with one fundamental matrix (MAGSAC++,
+        ``verify_error_px``; geometric verification, independent of the confidences' scale)."""
+        if self.criterion == "inliers":
+            return float(_f_inliers(m, self.config.verify_error_px))
         keep = m.confidence >= self.sigma
         n_conf = float(keep.sum())
         if self.criterion == "count":
@@ -253,7 +274,7 @@ class Detector:
             return float(m.confidence[keep].sum())
         if self.criterion == "fraction":
             return n_conf / max(len(m), self.config.criterion_min_matches)
-        raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | sum | auto)")
+        raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | sum | inliers | auto)")
 
     # ------------------------------------------------------------------------------------------ prompt
     def prepare_prompt(self, prompt_image: np.ndarray, K_prompt: np.ndarray | None,

@@ -42,13 +42,19 @@ def _default_models() -> ModelConfig:
     return ModelConfig(matcher=DEFAULT_MATCHER, descriptor=DEFAULT_DESCRIPTOR)
 
 
+# Calibrated failure of the pose task (pipelines/lmo.py on an LM-O pair draw disjoint from the benchmark's;
+# docs/benchmarks.md): a pose is claimed only with >= 25 inliers and a rotation that moves by <= 5 deg
+# (median) when 20 % of the matches are left out; otherwise "failed" with the reason.
+POSE_TWOVIEW = dict(min_inliers=25, bootstrap=6, bootstrap_fraction=0.8, max_rot_spread_deg=5.0)
+
+
 @dataclass
 class PoseConfig:
     """Everything :func:`estimate_pose` uses (``--set models.matcher=sift``, ``--set twoview.min_inliers=30``, ...)."""
 
     models: ModelConfig = field(default_factory=_default_models)
     detect: DetectConfig = field(default_factory=DetectConfig)
-    twoview: TwoViewConfig = field(default_factory=TwoViewConfig)
+    twoview: TwoViewConfig = field(default_factory=lambda: TwoViewConfig(**POSE_TWOVIEW))
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
 
 

@@ -148,3 +148,19 @@ def test_degenerate_inputs_never_raise():
     assert r.status in ("ok", "failed")
     with pytest.raises(ValueError):
         relative_pose(p0, p1, K0, K1, TwoViewConfig(estimator="nope"))
+
+
+def test_bootstrap_spread_flags_unstable_poses():
+    rng = np.random.default_rng(6)
+    p0, p1, R, t = _scene(rng, 15, [1.0, -0.2, 0.2], noise=0.5, outliers=0.2)
+    cfg = TwoViewConfig(bootstrap=6, max_rot_spread_deg=5.0)
+    res = relative_pose(p0, p1, K0, K1, cfg)
+    assert res.ok, res.reason
+    assert res.rot_spread_deg is not None and res.rot_spread_deg < 0.5
+    assert rotation_angle_deg(res.R.T @ R) < 1.0
+    # pure noise: whatever RANSAC finds changes from subset to subset
+    q0 = rng.uniform([0, 0], [640, 480], (120, 2))
+    q1 = rng.uniform([0, 0], [640, 480], (120, 2))
+    res = relative_pose(q0, q1, K0, K1, TwoViewConfig(bootstrap=6, max_rot_spread_deg=5.0, min_inliers=0))
+    assert not res.ok
+    assert "unstable" in res.reason and res.rot_spread_deg > 5.0

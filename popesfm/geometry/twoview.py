@@ -19,7 +19,8 @@ Models (chosen like COLMAP's two-view geometry, see :func:`relative_pose`)
   a homography explains nearly all essential-matrix inliers and its pose has at least as much support.
 
 A pair whose evidence is weak is returned with ``status="failed"`` and a reason (too few matches or
-inliers, too low an inlier ratio, an ill-conditioned rotation) instead of a wrong pose.
+inliers, too low an inlier ratio, a rotation that changes when some matches are left out (``bootstrap``),
+an ill-conditioned rotation) instead of a wrong pose.
 """
 from __future__ import annotations
 
@@ -62,6 +63,9 @@ class TwoViewConfig:
     min_inliers: int = 15
     min_inlier_ratio: float = 0.0
     max_rot_sigma_deg: float = 180.0  # fail when the rotation's 1-sigma uncertainty (Gauss-Newton) exceeds this
+    bootstrap: int = 0  # re-estimate on this many random subsets of the matches (0 = off) ...
+    bootstrap_fraction: float = 0.8  # ... each holding this share of them
+    max_rot_spread_deg: float = float("inf")  # fail when the median bootstrap rotation deviates more than this
 
 
 @dataclass
@@ -83,6 +87,7 @@ class TwoViewResult:
     model: str = ""  # "essential" | "rotation" | "homography" | "" (nothing estimated)
     tri_angle_deg: float = 0.0  # median triangulation angle of the essential inliers
     rot_sigma_deg: float = float("inf")  # 1-sigma rotation uncertainty (largest axis) from the Gauss-Newton covariance
+    rot_spread_deg: float | None = None  # median rotation change over the bootstrap re-estimates (None: not run)
     support: dict[str, int] = field(default_factory=dict)  # inliers of each model tried
     seconds: float = 0.0
 
@@ -102,6 +107,7 @@ class TwoViewResult:
             "num_matches": self.num_matches, "num_inliers": self.num_inliers,
             "tri_angle_deg": round(float(self.tri_angle_deg), 3),
             "rot_sigma_deg": None if not np.isfinite(self.rot_sigma_deg) else round(float(self.rot_sigma_deg), 3),
+            "rot_spread_deg": None if self.rot_spread_deg is None else round(float(self.rot_spread_deg), 3),
             "support": dict(self.support), "seconds": round(self.seconds, 4),
         }
 
@@ -452,8 +458,9 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
     COLMAP's two-view geometry: rotation-only when the essential inliers' median triangulation angle is
     below ``min_tri_angle_deg`` or the rotation explains nearly as many matches, the planar pose when the
     homography explains nearly all essential inliers and its pose is at least as well supported, else the
-    essential pose.  Finally the calibrated failure checks (``min_inliers``, ``min_inlier_ratio``,
-    ``max_rot_sigma_deg``) decide the status.  Never raises on degenerate input: it returns
+    essential pose.  Finally the calibrated failure checks (``min_inliers``, ``min_inlier_ratio``, the
+    bootstrap rotation spread ``max_rot_spread_deg`` when ``bootstrap > 0``, ``max_rot_sigma_deg``) decide
+    the status.  Never raises on degenerate input: it returns
     ``status="failed"`` with a reason.
     """
     cfg = config or TwoViewConfig()
@@ -527,19 +534,46 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         return done(TwoViewResult("failed", "no geometric model could be fitted to the matches", support=support))
 
     ninl = int(mask.sum())
+    spread = None
+    if cfg.bootstrap > 0 and ninl >= cfg.min_inliers:
+        spread = _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg, image_sizes)
     sigma = _guard(lambda: _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, cfg.max_error_px))
     sigma = float("inf") if sigma is None else sigma
     res = TwoViewResult("ok", "", R=R, t=t, inlier_mask=mask, num_inliers=ninl, model=model,
-                        tri_angle_deg=tri, rot_sigma_deg=sigma, support=support)
+                        tri_angle_deg=tri, rot_sigma_deg=sigma, rot_spread_deg=spread, support=support)
     if ninl < cfg.min_inliers:
         res.status, res.reason = "failed", f"too little shared surface: {ninl} inliers (need {cfg.min_inliers})"
     elif ninl / n < cfg.min_inlier_ratio:
         res.status, res.reason = "failed", (f"matches are mostly inconsistent: {ninl}/{n} inliers "
                                             f"({100 * ninl / n:.0f} % < {100 * cfg.min_inlier_ratio:.0f} %)")
+    elif spread is not None and spread > cfg.max_rot_spread_deg:
+        res.status, res.reason = "failed", (f"pose is unstable: the rotation changes by {spread:.1f} deg (median) when "
+                                            f"{100 * (1 - cfg.bootstrap_fraction):.0f} % of the matches are left out "
+                                            f"(> {cfg.max_rot_spread_deg:g} deg; {ninl} inliers)")
     elif sigma > cfg.max_rot_sigma_deg:
         res.status, res.reason = "failed", (f"rotation is ill-conditioned: 1-sigma {sigma:.1f} deg "
                                             f"> {cfg.max_rot_sigma_deg:g} deg ({ninl} inliers)")
     return done(res)
+
+
+def _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg: TwoViewConfig, image_sizes) -> float:
+    """Median rotation change (degrees) when the estimate is repeated on ``cfg.bootstrap`` random subsets
+    of ``bootstrap_fraction`` of the matches (seeded).  Small for a well-determined rotation; large when the
+    inliers are a lucky coincidence or the geometry is ambiguous (narrow field of view, little parallax).
+    A subset that gives no model counts 180."""
+    import dataclasses
+
+    n = len(kpts0)
+    rng = np.random.default_rng(cfg.seed + 7919)
+    sub_cfg = dataclasses.replace(cfg, bootstrap=0, min_inliers=0, min_matches=5, min_inlier_ratio=0.0,
+                                  max_rot_sigma_deg=180.0, max_rot_spread_deg=float("inf"))
+    spreads = []
+    for b in range(cfg.bootstrap):
+        idx = rng.choice(n, size=max(5, int(round(cfg.bootstrap_fraction * n))), replace=False)
+        sub_cfg.seed = cfg.seed + b + 1
+        r = relative_pose(kpts0[idx], kpts1[idx], K0, K1, sub_cfg, image_sizes)
+        spreads.append(rotation_angle_deg(r.R.T @ R) if r.R is not None else 180.0)
+    return float(np.median(spreads))
 
 
 # ---------------------------------------------------------------------------------------------------
