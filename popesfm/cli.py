@@ -98,6 +98,23 @@ def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay
     raise KeyboardInterrupt
 
 
+def _setup_logging() -> None:
+    """popesfm's warnings (e.g. a retry after CUDA ran out of memory) as ``popesfm: warning: ...`` lines."""
+    import logging
+
+    class _Fmt(logging.Formatter):
+        def format(self, record):
+            return f"popesfm: {record.levelname.lower()}: {record.getMessage()}"
+
+    logger = logging.getLogger("popesfm")
+    if not logger.handlers:
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(_Fmt())
+        logger.addHandler(h)
+        logger.setLevel(logging.WARNING)
+        logger.propagate = False
+
+
 def run() -> None:  # pragma: no cover - console entry used by `python -m popesfm`
     import os
     import signal
@@ -107,6 +124,7 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
     os.environ.setdefault("GLOG_minloglevel", "1")  # COLMAP's info lines would drown the progress display
 
     signal.signal(signal.SIGTERM, _sigterm)
+    _setup_logging()
     try:
         rv = main(standalone_mode=False)
     except click.ClickException as exc:  # usage errors and UserError: one line, their exit code

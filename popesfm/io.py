@@ -117,8 +117,16 @@ def image_size(path: Path | str) -> tuple[int, int]:
         with Image.open(path) as im:
             w, h = im.size
             orient = im.getexif().get(0x0112, 1)
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, Image.DecompressionBombError):
-        raise ImageError(f"not an image or unreadable: {path}") from None
+    except UnidentifiedImageError:
+        raise ImageError(f"not an image (or an unsupported format): {path}") from None
+    except Image.DecompressionBombError:
+        raise ImageError(f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
+                         f"corrupt, or downscale it first): {path}") from None
+    except FileNotFoundError:
+        raise ImageError(f"image not found: {path}") from None
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ImageError(f"cannot read image {path}: {msg}") from None
     return (h, w) if orient in (5, 6, 7, 8) else (w, h)
 
 

@@ -31,3 +31,11 @@ def browser():
         pytest.skip(f"chromium at {path} does not start headless here: {exc}")
     yield b
     b.close()
+
+
+@pytest.fixture(scope="session")
+def messy_run(tmp_path_factory):
+    """One real `popesfm reconstruct` of a tiny scene whose folder holds every awkward input (tests/_messy.py)."""
+    from _messy import messy_run as run
+
+    return run(tmp_path_factory.mktemp("messy"))

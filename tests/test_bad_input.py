@@ -2,6 +2,7 @@
 and nothing already in the folder is lost. (Cases that fail before any model is loaded: fast.)"""
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,9 @@ from PIL import Image
 
 
 def _img(path: Path, size=(64, 48), mode="RGB"):
-    rng = np.random.default_rng(0)
+    import zlib
+
+    rng = np.random.default_rng(zlib.crc32(path.name.encode()))  # different files, different pixels
     arr = rng.integers(0, 255, (size[1], size[0], 3), dtype=np.uint8)
     im = Image.fromarray(arr)
     if mode != "RGB":
@@ -68,35 +71,152 @@ def _setup(kind, root: Path, images: Path, prompt: Path):
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--resume", "--overwrite"]
     if kind == "unknown config key":
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--set", "mapper.nope=1"]
+    if kind == "invalid prompt intrinsics":
+        return [str(images), "--prompt", str(prompt), "--out", str(out), "--prompt-intrinsics", "1,2"]
+    if kind == "truncated prompt":
+        bad = root / "trunc.png"
+        data = (prompt.parent / "prompt.png").read_bytes()
+        bad.write_bytes(data[: len(data) // 2])
+        return [str(images), "--prompt", str(bad), "--out", str(out)]
+    if kind == "single view":
+        one = root / "one"
+        one.mkdir()
+        _img(one / "000.png")
+        return [str(one), "--prompt", str(prompt), "--out", str(out)]
+    if kind == "duplicate images only":
+        dup = root / "dup"
+        dup.mkdir()
+        _img(dup / "000.png")
+        (dup / "001.png").write_bytes((dup / "000.png").read_bytes())
+        return [str(dup), "--prompt", str(prompt), "--out", str(out)]
+    if kind == "missing masks folder":
+        return [str(images), "--prompt", str(prompt), "--out", str(out), "--masks", str(root / "nope")]
+    masks = root / "masks"
+    masks.mkdir()
+    for i in range(2):  # the object is in no view: every mask is empty
+        Image.fromarray(np.zeros((48, 64), np.uint8)).save(masks / f"{i:03d}.png")
+    if kind == "object absent from every view":
+        return [str(images), "--prompt", str(prompt), "--out", str(out), "--masks", str(masks)]
+    if kind == "all frames black or white":
+        bw = root / "bw"
+        bw.mkdir()
+        Image.fromarray(np.zeros((48, 64, 3), np.uint8)).save(bw / "000.png")
+        Image.fromarray(np.full((48, 64, 3), 255, np.uint8)).save(bw / "001.png")
+        return [str(bw), "--prompt", str(prompt), "--out", str(out), "--masks", str(masks)]
+    if kind == "prompt much larger than the views":
+        big = root / "big_prompt.png"
+        _img(big, (640, 640))
+        return [str(images), "--prompt", str(big), "--out", str(out), "--masks", str(masks)]
     raise KeyError(kind)
 
 
-CASES = [
-    ("missing folder", "image folder does not exist"),
-    ("empty folder", "no images"),
-    ("only non-image files", "can be read"),
-    ("prompt not an image", "prompt"),
-    ("missing prompt", "prompt"),
-    ("invalid intrinsics", "invalid intrinsics"),
-    ("existing output folder", "exists and is not empty"),
-    ("resume and overwrite", "exclude each other"),
-    ("unknown config key", "unknown config key"),
+CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expected warning line)
+    ("missing folder", "image folder does not exist", 2, None),
+    ("empty folder", "no images", 2, None),
+    ("only non-image files", "can be read", 2, None),
+    ("prompt not an image", "prompt", 2, None),
+    ("missing prompt", "prompt", 2, None),
+    ("truncated prompt", "prompt: cannot read image", 2, None),
+    ("invalid intrinsics", "invalid intrinsics", 2, None),
+    ("invalid prompt intrinsics", "--prompt-intrinsics: invalid intrinsics", 2, None),
+    ("existing output folder", "exists and is not empty", 2, None),
+    ("resume and overwrite", "exclude each other", 2, None),
+    ("unknown config key", "unknown config key", 2, None),
+    ("single view", "need at least 2 views", 2, None),
+    ("duplicate images only", "duplicate of 000.png", 2, None),
+    ("missing masks folder", "--masks", 2, None),
+    # these run detection (here: the masks) first, so they leave OUT/report.json with every view's reason
+    ("object absent from every view", "the object was not found in any of the 2 views", 1, None),
+    ("all frames black or white", "blank frame: all black", 1, None),
+    ("prompt much larger than the views", "not found in any", 1, "larger than the views"),
 ]
 
 
-@pytest.mark.parametrize("kind,message", CASES, ids=[c[0] for c in CASES])
-def test_bad_input_gives_one_line_and_exit_2(case, kind, message):
+@pytest.mark.parametrize("kind,message,code,warning", CASES, ids=[c[0] for c in CASES])
+def test_bad_input_gives_one_line_and_its_exit_code(case, kind, message, code, warning):
     root, images, prompt = case
     before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
     args = _setup(kind, root, images, prompt)
     before.update({p: p.read_bytes() for p in root.rglob("*") if p.is_file() and p not in before})
-    rc, out, err = _run(["reconstruct", *args], root)
-    assert rc == 2, (rc, err)
-    assert "Traceback" not in err
+    rc, out, err = _run(["reconstruct", *args, "--quiet"], root)  # no progress lines on stderr
+    assert rc == code, (rc, err)
+    assert "Traceback" not in err + out
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("popesfm: error:"), err
-    assert message in lines[0], lines[0]
+    errors = [ln for ln in lines if ln.startswith("popesfm: error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], err  # one error line, last
+    assert all(ln.startswith("popesfm: warning:") for ln in lines[:-1]), err
+    assert message in errors[0], errors[0]
+    if warning:
+        assert any(warning in ln for ln in lines[:-1]), err
+    else:
+        assert len(lines) == 1, err
     for p, data in before.items():  # nothing that was there is lost or changed
         assert p.is_file() and p.read_bytes() == data, p
-    if kind != "existing output folder":
+    if code == 2 and kind != "existing output folder":
         assert not (root / "out").exists()  # a bad input leaves no output folder behind
+    elif code == 1:  # the job ran: every view's reason is in the report
+        report = json.loads((root / "out" / "report.json").read_text())
+        assert report["finished"] and all(v["status"] == "failed" and v["reason"] for v in report["views"])
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Cases that reach the models: one real `reconstruct` on a tiny synthetic scene (320x240, GT masks so that
+# detection is not the point) whose images folder holds every kind of awkward file at once. Each row of the
+# table is checked against that one run: its per-view status and reason in report.json, and for the image
+# layouts that the view registered where the ground truth says.
+# ---------------------------------------------------------------------------------------------------------
+# (file, expected status, a phrase of the reason); the layouts must also register at their GT pose
+MESSY = [
+    ("000.png", "registered", ""),
+    ("001.png", "registered", ""),  # grayscale
+    ("002.png", "registered", ""),  # RGBA
+    ("003.png", "registered", ""),  # 16-bit
+    ("004.png", "registered", ""),  # palette
+    ("005.jpg", "registered", ""),  # EXIF orientation 6
+    ("006.png", "registered", ""),  # 4x larger image: its own camera, --intrinsics scaled to it
+    ("007.png", "registered", ""),
+    ("fake.png", "failed", "not an image"),
+    ("trunc.jpg", "failed", "cannot read image"),
+    ("trunc.png", "failed", "cannot read image"),
+    ("black.png", "failed", "blank frame: all black"),
+    ("white.png", "failed", "blank frame: all white"),
+    ("000_copy.png", "failed", "duplicate of 000.png"),
+]
+
+
+def test_messy_folder_run_succeeds_quietly(messy_run):
+    r = messy_run
+    assert r["rc"] == 0, r["stderr"][-2000:]
+    assert "Traceback" not in r["stderr"] + r["stdout"]
+    for p, data in r["before"].items():  # inputs and the user's own files are untouched
+        assert p.is_file() and p.read_bytes() == data, p
+    report = json.loads((r["out"] / "report.json").read_text())
+    assert report["finished"] is True
+    names = [v["name"] for v in report["views"]]
+    assert sorted(names) == sorted(n for n, _, _ in MESSY)  # every image file has a status; notes.txt none
+    assert len(set(names)) == len(names)
+
+
+@pytest.mark.parametrize("name,status,reason", MESSY, ids=[m[0] for m in MESSY])
+def test_messy_folder_per_view_status(messy_run, name, status, reason):
+    from popesfm.eval.reconstruction import evaluate_poses, poses_of
+    from popesfm.sfm.state import load_output
+
+    r = messy_run
+    report = json.loads((r["out"] / "report.json").read_text())
+    entry = next(v for v in report["views"] if v["name"] == name)
+    assert entry["status"] == status, entry
+    assert reason in entry["reason"] and "\n" not in entry["reason"], entry
+    if status == "failed":
+        assert name in r["stdout"]  # the summary lists it with its reason
+        return
+    rec, _ = load_output(r["out"])
+    img = next(im for im in rec.images.values() if im.name == name)
+    cam = rec.camera(img.camera_id)
+    size = (1280, 960) if name == "006.png" else (320, 240)
+    assert (cam.width, cam.height) == size  # one camera per image size, in the original pixels
+    K = np.asarray(r["gt"]["images"][int(name[:3])]["K"], float) * ([[size[0] / 320]] * 2 + [[1]])
+    assert np.allclose(cam.calibration_matrix(), K, atol=1e-6)
+    gt = {im["name"].replace("005.png", "005.jpg"): (im["R"], im["t"]) for im in r["gt"]["images"]}
+    ev = evaluate_poses(poses_of(rec), gt)
+    assert ev["rot_err_aligned"][name] < 3.0, ev["rot_err_aligned"]  # 320x240 images: about 1-2 deg

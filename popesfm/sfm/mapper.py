@@ -75,9 +75,23 @@ class MapperConfig:
     local_ba_images: int = 6
     global_ba_every: int = 5  # global BA every N registered views (and at the end)
     max_reg_trials: int = 3  # a failing view is retried this often as the model grows
+    # Retry pass, after the main loop: each view that failed is matched to up to retry_neighbors more
+    # registered views (those nearest, by viewing direction, to the registered view it matches best),
+    # the new pairs join the correspondence graph and registration is tried again (same PnP thresholds);
+    # repeated while views get added, at most retry_rounds times (0 = off).
+    retry_rounds: int = 3
+    retry_neighbors: int = 8
+    # A PnP pose is registered only if at least this fraction of the model's points, seen from it, project
+    # onto the view's object mask (dilated by 1 % of the diagonal); 0 = off.
+    min_silhouette_agreement: float = 0.97
     camera_model: str = "SIMPLE_RADIAL"
     use_background: bool = False  # also match the static background (not object-centric)
     seed: int = 0
+    # Views whose longer side exceeds this are downscaled (area filter) for the detector; its mask and box
+    # are scaled back, so masks, keypoints, intrinsics and poses stay in the original pixels.  (The matcher
+    # and the descriptor see the object crops, resized to crop_size / 224 px, whatever the image size.)
+    max_image_side: int = 1600
+    blank_std: float = 2.0  # a view whose grey-level standard deviation is below this is a blank frame
 
 
 @dataclass
@@ -160,22 +174,38 @@ def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | No
     given = parse_intrinsics(intrinsics) if intrinsics else None
     problems: list[dict] = []
     views: list[View] = []
-    for p in files:
+    sized: list[tuple[Path, int, int]] = []
+    for p, dup in zip(files, _duplicates(files)):
+        if dup is not None:
+            problems.append({"name": p.name, "status": "failed", "reason": f"duplicate of {dup} (identical file)"})
+            continue
         try:
             w, h = image_size(p)
         except ImageError as exc:
             problems.append({"name": p.name, "status": "failed", "reason": str(exc)})
             continue
+        sized.append((p, w, h))
+    given_size = None
+    if given is not None and sized:  # --intrinsics belong to the most common image size
+        from collections import Counter
+
+        given_size = Counter((w, h) for _, w, h in sized).most_common(1)[0][0]
+    for p, w, h in sized:
         if given is not None:
-            intr = given
+            intr = _intrinsics_for_size(given, given_size, (w, h), p)
         else:
             intr = intrinsics_prior(p, w, h)
         K = intr.K
         views.append(View(name=p.name, path=p, width=w, height=h, K=K, intrinsics_source=intr.source,
                           camera_key=(w, h, round(K[0, 0], 3), round(K[1, 1], 3), round(K[0, 2], 3),
                                       round(K[1, 2], 3))))
+        if given is not None and (w, h) != given_size:
+            views[-1].info["intrinsics"] = (f"--intrinsics (for {given_size[0]}x{given_size[1]}) scaled to {w}x{h}"
+                                            if intr.source == "given" else
+                                            f"{intr.source} (--intrinsics are for {given_size[0]}x{given_size[1]})")
     try:
         pw, ph = image_size(prompt_path)
+        load_image(prompt_path)  # one image: read it whole now, so a corrupt prompt fails before OUT is made
     except ImageError as exc:
         raise ReconstructError(f"prompt: {exc}", code=2) from None
     if prompt_intrinsics:
@@ -193,6 +223,67 @@ def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | No
     prompt = View(name=pname, path=prompt_path, width=pw, height=ph, K=pK, intrinsics_source=psrc,
                   is_prompt=True, camera_key=("prompt",))
     return prompt, views, problems
+
+
+def _input_warnings(prompt: View, views: list[View], prompt_intrinsics: str | None) -> list[str]:
+    """Inputs that work but probably not as the user meant (logged, and kept in report.json)."""
+    out = []
+    long_views = float(np.median([max(v.width, v.height) for v in views]))
+    if not prompt_intrinsics and max(prompt.width, prompt.height) > 1.5 * long_views:
+        out.append(f"the prompt ({prompt.width}x{prompt.height}) is larger than the views (longer side "
+                   f"{long_views:.0f} px), so it is not a crop of a photo like them and its default focal length "
+                   f"(the views', {prompt.K[0, 0]:.0f} px) is probably wrong: pass --prompt-intrinsics")
+    sizes = sorted({(v.width, v.height) for v in views})
+    if len(sizes) > 1:
+        out.append(f"the views have {len(sizes)} image sizes ({', '.join(f'{w}x{h}' for w, h in sizes[:4])}"
+                   f"{', ...' if len(sizes) > 4 else ''}): one camera per size")
+    return out
+
+
+def _duplicates(files: list[Path]) -> list[str | None]:
+    """For each file, the name of an earlier byte-identical file, else None (only equal-sized files are hashed)."""
+    import hashlib
+    from collections import defaultdict
+
+    by_size: dict[int, list[int]] = defaultdict(list)
+    for i, p in enumerate(files):
+        try:
+            by_size[p.stat().st_size].append(i)
+        except OSError:
+            pass
+    out: list[str | None] = [None] * len(files)
+    for idx in by_size.values():
+        if len(idx) < 2:
+            continue
+        seen: dict[bytes, str] = {}
+        for i in idx:
+            h = hashlib.blake2b(digest_size=16)
+            try:
+                with open(files[i], "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
+            except OSError:
+                continue  # unreadable: reported when its header is read
+            d = h.digest()
+            if d in seen:
+                out[i] = seen[d]
+            else:
+                seen[d] = files[i].name
+    return out
+
+
+def _intrinsics_for_size(given: Intrinsics, given_size: tuple[int, int], size: tuple[int, int], path: Path
+                         ) -> Intrinsics:
+    """``--intrinsics`` for a view of ``size``: as given for the most common size, scaled for the same camera at
+    another resolution (same aspect ratio), else the prior of that size (one camera per size either way)."""
+    (gw, gh), (w, h) = given_size, size
+    if (w, h) == (gw, gh):
+        return given
+    sx, sy = w / gw, h / gh
+    if abs(sx - sy) <= 0.01 * max(sx, sy):
+        # as exact as the given ones (same camera): "given", so the mapper keeps them fixed like those
+        return Intrinsics(given.fx * sx, given.fy * sy, given.cx * sx, given.cy * sy, source="given")
+    return intrinsics_prior(path, w, h)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -343,6 +434,17 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
             image = v.load()
         except ImageError as exc:
             v.status, v.reason = "failed", str(exc)
+            run.write_report()
+            continue
+        if (image.shape[1], image.shape[0]) != (v.width, v.height):  # the file changed since its header was read
+            v.status, v.reason = "failed", (f"image is {image.shape[1]}x{image.shape[0]}, its header said "
+                                            f"{v.width}x{v.height}")
+            continue
+        blank = _blank_reason(image, run.cfg.mapper.blank_std)
+        if blank:
+            v.status, v.reason = "failed", blank
+            v.info["detection"] = {"score": 0.0, "reason": blank}
+            run.write_report()
             continue
         found, score, reason, mask = False, 0.0, "", None
         if masks_dir is not None:
@@ -364,11 +466,19 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
                 else:
                     found, score = True, 1.0
         else:
-            det = run.model("detector").detect(prompt_img, prompt_mask, image, K_prompt=prompt.K, K_target=v.K,
+            small, K_small, scale = _downscaled(image, v.K, run.cfg.mapper.max_image_side)
+            det = run.model("detector").detect(prompt_img, prompt_mask, small, K_prompt=prompt.K, K_target=K_small,
                                                prompt=prompt_crop)
+            del small
             score = float(getattr(det, "score", 0.0))
             if det.ok:
                 found, mask = True, det.mask
+                if scale != 1.0:  # back to the original pixels
+                    import cv2
+
+                    mask = cv2.resize(np.asarray(mask, np.uint8) * 255, (v.width, v.height),
+                                      interpolation=cv2.INTER_LINEAR) > 127
+                    v.info["detected_at"] = [int(round(v.width * scale)), int(round(v.height * scale))]
             else:
                 reason = det.reason or "object not found"
         if found:
@@ -384,6 +494,36 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
         run.stage("detect", v.name, image=image, mask=mask)
         run.timed("detect", t)
         run.write_report()
+
+
+def _blank_reason(image: np.ndarray, min_std: float) -> str:
+    """Why ``image`` cannot be used (an all-black / all-white / one-colour frame), or ""."""
+    step = max(1, int(np.sqrt(image.shape[0] * image.shape[1] / 250_000)))  # ~250k pixels are enough
+    grey = image[::step, ::step].astype(np.float32).mean(axis=2)
+    if float(grey.std()) >= min_std:
+        return ""
+    m = float(grey.mean())
+    kind = "all black" if m < 16 else "all white" if m > 239 else f"a single colour (mean grey {m:.0f})"
+    return f"blank frame: {kind}, nothing to match"
+
+
+def _downscaled(image: np.ndarray, K: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """``image`` with its longer side at most ``max_side`` (area filter), its K, and the scale (1.0: unchanged).
+
+    K follows COLMAP's pixel convention (pixel centres at +0.5), where scaling pixels scales K's first two rows.
+    """
+    h, w = image.shape[:2]
+    if max_side <= 0 or max(h, w) <= max_side:
+        return image, K, 1.0
+    import cv2
+
+    s = max_side / max(h, w)
+    nw, nh = max(1, int(round(w * s))), max(1, int(round(h * s)))
+    small = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+    Ks = np.asarray(K, np.float64).copy()
+    Ks[0] *= nw / w
+    Ks[1] *= nh / h
+    return small, Ks, s
 
 
 def _match(run: _Run) -> dict[tuple[int, int], Any]:
@@ -696,17 +836,27 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
     except (ImageError, ValueError) as exc:
         raise ReconstructError(str(exc), code=2) from None
+    if masks is not None and not Path(masks).is_dir():
+        raise ReconstructError(f"--masks: not a folder: {masks}", code=2)
     if not views:
         raise ReconstructError(f"none of the {len(problems)} image files in {images} can be read: "
                                + "; ".join(f"{q['name']}: {q['reason']}" for q in problems[:3]), code=2)
+    if len(views) < 2:
+        skipped = f" ({len(problems)} other file(s) skipped: {problems[0]['reason']})" if problems else ""
+        raise ReconstructError(f"need at least 2 views to reconstruct, {images} has 1 usable image{skipped}; "
+                               f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
+    warnings = _input_warnings(p, views, prompt_intrinsics)
     layout = _prepare_out(Path(out), resume, overwrite)
+    for w in warnings:
+        log.warning(w)
     run = _Run(layout, cfg, observer)
     if resume and layout.report.is_file():
         prev = read_report(layout.root)
         run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
         run.report["resumed"] = int(prev.get("resumed", 0))
     run.prompt, run.views, run.all = p, views, [p] + views
-    run.report.update({"images_dir": str(images), "unreadable": problems, "config": _config_dict(cfg),
+    run.report.update({"images_dir": str(images), "unreadable": problems, "warnings": warnings,
+                       "config": _config_dict(cfg),
                        "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
                                       "prompt": p.intrinsics_source}})
     if observer is not None:
@@ -715,6 +865,12 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         except Exception as exc:
             log.warning("viewer: %s", exc)
     _detect(run, Path(masks) if masks else None)
+    found = [v for v in run.views if v.status == "detected"]
+    if not found:  # nothing to reconstruct: say why, per view in report.json
+        run.write_report(finished=True)
+        reasons = "; ".join(f"{v.name}: {v.reason}" for v in run.views[:3])
+        raise ReconstructError(f"the object was not found in any of the {len(run.views)} views ({reasons}"
+                               f"{'; ...' if len(run.views) > 3 else ''}); details in {layout.report}")
     pair_matches = _match(run)
     from .database import build_database, make_camera
 
