@@ -406,13 +406,31 @@ class DinoV2Descriptor(_RegionsByCrops):
                 im = im * m[..., None].astype(np.uint8)
             r = cv2.resize(im, (s, s), interpolation=cv2.INTER_AREA if max(im.shape[:2]) > s else cv2.INTER_LINEAR)
             batch.append((r.astype(np.float32) / 255.0 - self.MEAN) / self.STD)
-        x = torch.as_tensor(np.stack(batch), device=self.device).permute(0, 3, 1, 2).contiguous()
-        ctx = torch.autocast("cuda", dtype=torch.float16) if self.half else contextlib.nullcontext()
-        out = []
-        with torch.inference_mode(), ctx:
-            for i in range(0, len(x), 32):
-                out.append(self.model.forward_features(x[i:i + 32])[:, 0].float().cpu().numpy())
-        return l2n(np.concatenate(out))
+        from .oom import with_oom_fallback
+
+        step = [32]
+
+        def attempt():
+            x = torch.as_tensor(np.stack(batch), device=self.device).permute(0, 3, 1, 2).contiguous()
+            ctx = torch.autocast("cuda", dtype=torch.float16) if self.half else contextlib.nullcontext()
+            out = []
+            with torch.inference_mode(), ctx:
+                for i in range(0, len(x), step[0]):
+                    out.append(self.model.forward_features(x[i:i + step[0]])[:, 0].float().cpu().numpy())
+            return out
+
+        def shrink():
+            if step[0] <= 1:
+                return None
+            step[0] = max(1, step[0] // 8)
+            return f"batches of {step[0]}"
+
+        def to_cpu():
+            if self.device != "cpu":
+                self.model = load_dinov2("cpu", False, self.params.dinov2_size)
+            self.device, self.half = "cpu", False
+
+        return l2n(np.concatenate(with_oom_fallback(f"descriptor {self.name}", attempt, shrink, to_cpu)))
 
 
 # ------------------------------------------------------------------------------------------- combos

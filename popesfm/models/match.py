@@ -402,14 +402,37 @@ class _BaseMatcher:
         for m, im, which in ((mask0, image0, "mask0"), (mask1, image1, "mask1")):
             if m is not None and np.asarray(m).shape != im.shape[:2]:
                 raise ValueError(f"{which} has shape {np.asarray(m).shape}, its image {im.shape[:2]}")
-        r0, s0, v0 = resize_for_matching(image0, self.cfg.max_size, self.cfg.min_size, self.info.divisor)
-        r1, s1, v1 = resize_for_matching(image1, self.cfg.max_size, self.cfg.min_size, self.info.divisor)
-        m0 = _prepare_mask(mask0, v0, r0.shape)
-        m1 = _prepare_mask(mask1, v1, r1.shape)
-        if (m0 is not None and not m0.any()) or (m1 is not None and not m1.any()):
+        from .oom import with_oom_fallback
+
+        size = [self.cfg.max_size]
+
+        def attempt():
+            r0, s0, v0 = resize_for_matching(image0, size[0], min(self.cfg.min_size, size[0]), self.info.divisor)
+            r1, s1, v1 = resize_for_matching(image1, size[0], min(self.cfg.min_size, size[0]), self.info.divisor)
+            m0 = _prepare_mask(mask0, v0, r0.shape)
+            m1 = _prepare_mask(mask1, v1, r1.shape)
+            if (m0 is not None and not m0.any()) or (m1 is not None and not m1.any()):
+                return None
+            with torch.inference_mode():
+                return self._match_resized(r0, r1, m0, m1), s0, s1
+
+        def shrink():  # this pair only: the next pair tries the full size again
+            longest = max(image0.shape[:2] + image1.shape[:2])
+            current = min(max(longest, self.cfg.min_size), size[0])  # the longer side the network saw
+            new = max(64, current // 2)
+            if new >= current:
+                return None
+            size[0] = new
+            return f"{new} px (longer side)"
+
+        def to_cpu():  # for good, at the full size again: the networks are loaded once more, on the CPU
+            self.device, self.half = "cpu", False
+            size[0] = self.cfg.max_size
+
+        res = with_oom_fallback(f"matcher {self.name}", attempt, shrink, to_cpu)
+        if res is None:
             return Matches.empty()
-        with torch.inference_mode():
-            k0, k1, conf = self._match_resized(r0, r1, m0, m1)
+        (k0, k1, conf), s0, s1 = res
         k0 = np.asarray(k0, dtype=np.float64).reshape(-1, 2) / s0
         k1 = np.asarray(k1, dtype=np.float64).reshape(-1, 2) / s1
         conf = np.clip(np.nan_to_num(np.asarray(conf, dtype=np.float64).reshape(-1)), 0.0, 1.0)

@@ -171,12 +171,28 @@ class SamSegmenter:
             if hit is not None:
                 self._cache.move_to_end(key)
                 return hit
-        emb = self._encode(image)
+        from .oom import with_oom_fallback
+
+        emb = with_oom_fallback(f"segmenter {self.name}", lambda: self._encode(image), self._to_half, self._to_cpu)
         with self._lock:
             self._cache[key] = emb
             while len(self._cache) > max(1, self.params.embedding_cache):
                 self._cache.popitem(last=False)
         return emb
+
+    def _to_half(self) -> str | None:
+        """The smaller setting after a CUDA out-of-memory error: half precision (SAM's input size is fixed)."""
+        if self.half or not self.device.startswith("cuda"):
+            return None
+        self.half = True
+        return "half precision"
+
+    def _to_cpu(self) -> None:
+        """Continue on the CPU for good (a CPU copy of the network; the GPU one stays cached for others)."""
+        if self.device != "cpu":
+            self.model = _load_model(self.name, "cpu", False)[0]
+        self.device, self.half = "cpu", False
+        self.clear_cache()  # embeddings on the GPU are not reused
 
     def set_image(self, image: np.ndarray) -> None:
         self._embedding(image)

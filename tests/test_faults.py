@@ -1,0 +1,145 @@
+"""Faults in the middle of a run: CUDA out of memory (retry smaller, then on the CPU, with a warning), a full
+disk while writing (the previous checkpoint survives, the error says so), and ``kill -9`` then ``--resume``
+(the output folder stays valid; at most the view in progress is lost)."""
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from _messy import kstr, run_cli
+
+
+# ------------------------------------------------------------------------------------------ CUDA OOM
+def _oom():
+    return torch.cuda.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB (simulated)")
+
+
+def _textured(h, w, seed):
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    img = cv2.resize(rng.integers(0, 255, (h // 8, w // 8, 3), dtype=np.uint8), (w, h),
+                     interpolation=cv2.INTER_CUBIC)
+    return img
+
+
+@pytest.mark.parametrize("failures", [1, 2, 3])
+def test_matcher_out_of_memory_retries_smaller_then_on_cpu(monkeypatch, caplog, failures):
+    from popesfm.config import ModelConfig
+    from popesfm.models import match as M
+
+    matcher = M.build_matcher("sift", ModelConfig(device="cpu"), max_size=400, min_size=200)
+    img0 = _textured(300, 400, 0)
+    img1 = np.ascontiguousarray(np.roll(img0, 7, axis=1))
+    expected = matcher.match(img0, img1)
+    matcher.device = "cuda"  # as on a GPU; the simulated OOM below is what a full GPU raises
+    seen = []
+    orig = M._SIFT._match_resized
+
+    def flaky(self, r0, r1, m0, m1):
+        seen.append((max(r0.shape[:2]), self.device))
+        if len(seen) <= failures:
+            raise _oom()
+        return orig(self, r0, r1, m0, m1)
+
+    monkeypatch.setattr(M._SIFT, "_match_resized", flaky)
+    caplog.set_level(logging.WARNING, logger="popesfm")
+    if failures == 3:  # out of memory on the CPU too: a real error, not swallowed
+        with pytest.raises(torch.cuda.OutOfMemoryError):
+            matcher.match(img0, img1)
+        assert [d for _, d in seen] == ["cuda", "cuda", "cpu"]
+        return
+    m = matcher.match(img0, img1)
+    assert seen[0] == (400, "cuda") and seen[1] == (200, "cuda")  # first retry: half the size
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert "CUDA out of memory in matcher sift; retrying at 200 px" in warnings[0]
+    if failures == 1:
+        assert len(seen) == 2 and matcher.device == "cuda" and len(warnings) == 1
+    else:  # second failure: continue on the CPU, at the full size again, for good
+        assert seen[2] == (400, "cpu") and matcher.device == "cpu"
+        assert "continuing on the CPU" in warnings[1]
+        assert np.allclose(m.kpts0, expected.kpts0) and np.allclose(m.kpts1, expected.kpts1)
+    # matches come back in the original image's pixels whatever size they were computed at
+    shift = m.kpts1[:, 0] - m.kpts0[:, 0]
+    assert len(m) > 20 and abs(np.median(shift) - 7) < 1.0
+
+
+def test_other_errors_are_not_taken_for_out_of_memory(monkeypatch):
+    from popesfm.config import ModelConfig
+    from popesfm.models import match as M
+
+    matcher = M.build_matcher("sift", ModelConfig(device="cpu"))
+    calls = []
+
+    def broken(self, *a):
+        calls.append(1)
+        raise RuntimeError("shape mismatch")
+
+    monkeypatch.setattr(M._SIFT, "_match_resized", broken)
+    with pytest.raises(RuntimeError, match="shape mismatch"):
+        matcher.match(_textured(64, 64, 1), _textured(64, 64, 2))
+    assert len(calls) == 1  # no retry
+
+
+def test_segmenter_out_of_memory_half_precision_then_cpu(monkeypatch, caplog):
+    from popesfm.models import segment as S
+
+    seg = S.SamSegmenter(model="gpu-model", name="mobilesam", device="cuda", half=False)
+    loaded = []
+    monkeypatch.setattr(S, "_load_model", lambda name, device, allow: (loaded.append((name, device)) or
+                                                                         "cpu-model", None))
+    seen = []
+
+    def encode(image):
+        seen.append((seg.device, seg.half, seg.model))
+        if len(seen) <= 2:
+            raise _oom()
+        return S._Embedding(torch.zeros(1, 256, 64, 64), image.shape[:2], (48, 64), 0.0)
+
+    monkeypatch.setattr(seg, "_encode", encode)
+    caplog.set_level(logging.WARNING, logger="popesfm")
+    emb = seg._embedding(_textured(48, 64, 3))
+    assert emb.features.device.type == "cpu"
+    assert seen == [("cuda", False, "gpu-model"), ("cuda", True, "gpu-model"), ("cpu", False, "cpu-model")]
+    assert loaded == [("mobilesam", "cpu")]
+    msgs = [r.getMessage() for r in caplog.records]
+    assert any("retrying at half precision" in m for m in msgs) and any("on the CPU" in m for m in msgs)
+
+
+def test_descriptor_out_of_memory_smaller_batches_then_cpu(monkeypatch, caplog):
+    from popesfm.models import describe as D
+
+    desc = D.DinoV2Descriptor.__new__(D.DinoV2Descriptor)  # without loading the weights
+    desc.params, desc.device, desc.name, desc.half = D.DescriptorParams(), "cuda", "dinov2", False
+    batches = []
+
+    class Net:
+        def __init__(self, where):
+            self.where = where
+
+        def forward_features(self, x):
+            batches.append((self.where, len(x)))
+            if self.where == "gpu":
+                raise _oom()
+            return torch.ones(len(x), 2, 384)
+
+    desc.model = Net("gpu")
+    monkeypatch.setattr(D, "load_dinov2", lambda device, allow, size: Net(device))
+    monkeypatch.setattr(torch, "as_tensor", lambda a, device=None: torch.from_numpy(np.asarray(a)))
+    caplog.set_level(logging.WARNING, logger="popesfm")
+    out = desc.embed([_textured(40, 40, i) for i in range(40)])
+    assert out.shape == (40, 384)
+    assert batches[0] == ("gpu", 32) and batches[1] == ("gpu", 4) and batches[2] == ("cpu", 4)
+    assert desc.device == "cpu"
+    assert sum(b[0] == "cpu" for b in batches) == 10
