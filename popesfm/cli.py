@@ -210,12 +210,12 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
     except (FileNotFoundError, NotADirectoryError, PermissionError) as exc:
         raise UserError(str(exc)) from None
-    except OSError as exc:
-        import errno
-
-        if exc.errno == errno.ENOSPC:
-            raise UserError(f"disk full while writing {out}; the previous checkpoint is intact, free space and "
-                            f"run again with --resume", code=EXIT_FAILURE) from None
+    except (OSError, RuntimeError) as exc:
+        if _disk_full(exc):
+            raise UserError(f"disk full while writing {out} ({_first_line(exc)}); the previous checkpoint is "
+                            f"intact: free some space and run again with --resume", code=EXIT_FAILURE) from None
+        if isinstance(exc, OSError) and exc.filename:  # e.g. an unwritable --out
+            raise UserError(f"cannot write {exc.filename}: {exc.strerror or exc}", code=EXIT_FAILURE) from None
         raise
     _print_summary(result.report, out)
     if export_formats:
@@ -234,6 +234,21 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         live.wait_forever()
     if result.num_registered == 0:
         sys.exit(EXIT_FAILURE)
+
+
+def _disk_full(exc: BaseException) -> bool:
+    """A write failed because the disk (or the quota, or the file size limit) is full."""
+    import errno
+
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return True
+    msg = str(exc).lower()  # SQLite (the COLMAP database) and C++ writers say it in words
+    return "disk is full" in msg or "no space left" in msg
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return text[0] if text else type(exc).__name__
 
 
 def _print_summary(report: dict, out) -> None:

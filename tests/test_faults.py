@@ -143,3 +143,53 @@ def test_descriptor_out_of_memory_smaller_batches_then_cpu(monkeypatch, caplog):
     assert batches[0] == ("gpu", 32) and batches[1] == ("gpu", 4) and batches[2] == ("cpu", 4)
     assert desc.device == "cpu"
     assert sum(b[0] == "cpu" for b in batches) == 10
+
+
+# ------------------------------------------------------------------------------------------ disk full
+def _userns_tmpfs_works() -> str | None:
+    """None when `unshare -rm` + a tmpfs mount work here (root, or unprivileged user namespaces), else why not."""
+    if not shutil.which("unshare"):
+        return "no `unshare` (util-linux) on this machine"
+    p = subprocess.run(["unshare", "-rm", "sh", "-c", "d=$(mktemp -d) && mount -t tmpfs -o size=64k tmpfs $d"],
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        return f"cannot mount a private tmpfs here (unshare -rm: {p.stderr.strip() or p.returncode})"
+    return None
+
+
+def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
+    """OUT/sparse on a real 256 KiB tmpfs (private mount namespace): the model outgrows it mid-run."""
+    from _messy import reconstruct_args
+
+    why = _userns_tmpfs_works()
+    if why:
+        pytest.skip(why)
+    assert messy_run["rc"] == 0
+    out = tmp_path / "out"
+    (out / "sparse").mkdir(parents=True)
+    shutil.copytree(messy_run["out"] / "cache", out / "cache")  # this test is about writing the model
+    shutil.copytree(messy_run["out"] / "masks", out / "masks")
+    (out / "cache" / "database.db").unlink()
+    snap = tmp_path / "snapshot"
+    cmd = [sys.executable, "-m", "popesfm", *reconstruct_args(messy_run["root"], messy_run["gt"], out, "--resume")]
+    script = ('mount -t tmpfs -o size=256k tmpfs "$1" || exit 99; shift; "$@"; rc=$?; '
+              f'cp -a {out / "sparse"} {snap}; exit $rc')
+    p = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", str(out / "sparse"), *cmd],
+                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert p.returncode == 1, (p.returncode, p.stderr[-3000:])
+    assert "Traceback" not in p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("popesfm: warning:")]
+    assert len(lines) == 1 and lines[0].startswith("popesfm: error: disk full while writing"), p.stderr
+    assert "No space left on device" in lines[0]
+    assert "previous checkpoint is intact" in lines[0] and "--resume" in lines[0]
+    # the surviving checkpoint: the model (no half-written temp folders beside it) and the report agree
+    assert sorted(q.name for q in snap.iterdir()) == ["0"]
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(snap / "0"))
+    report = json.loads((out / "report.json").read_text())
+    assert report["finished"] is False
+    reg = {im.name for im in rec.images.values() if im.has_pose} - {report["prompt"]["name"]}
+    assert len(reg) == report["totals"]["registered"] >= 2
+    assert reg == {v["name"] for v in report["views"] if v["status"] == "registered"}
+    assert len(reg) < 8  # it did run out of space before the end

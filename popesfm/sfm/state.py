@@ -121,6 +121,7 @@ def write_model_atomic(rec, sparse_dir: Path) -> None:
         for f in tmp.iterdir():  # fsync the files before the swap
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
+        _check_written(tmp)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -132,6 +133,52 @@ def write_model_atomic(rec, sparse_dir: Path) -> None:
     os.replace(tmp, sparse_dir)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def _binary_model_complete(folder: Path) -> bool:
+    """True when the COLMAP binary files in ``folder`` are whole: every record that the counts at their start
+    announce is there and nothing follows (images.bin and points3D.bin, written last, are walked record by
+    record; the small files must hold at least their count)."""
+    import struct
+
+    for name in ("cameras.bin", "rigs.bin", "frames.bin"):
+        f = folder / name
+        if f.is_file() and f.stat().st_size < 8:
+            return False
+    try:
+        data = (folder / "images.bin").read_bytes()
+        (n,) = struct.unpack_from("<Q", data, 0)
+        pos = 8
+        for _ in range(n):  # id u32, qvec 4d, tvec 3d, camera_id u32, name\0, n u64, n x (x, y, point3D_id)
+            pos += 64
+            end = data.index(b"\0", pos)
+            (m,) = struct.unpack_from("<Q", data, end + 1)
+            pos = end + 9 + 24 * m
+        if pos != len(data):
+            return False
+        data = (folder / "points3D.bin").read_bytes()
+        (n,) = struct.unpack_from("<Q", data, 0)
+        pos = 8
+        for _ in range(n):  # id u64, xyz 3d, rgb 3u8, error d, track length u64, track x (image_id, idx) u32
+            (t,) = struct.unpack_from("<Q", data, pos + 43)
+            pos += 51 + 8 * t
+        return pos == len(data)
+    except (OSError, struct.error, ValueError):
+        return False
+
+
+def _check_written(folder: Path) -> None:
+    """pycolmap's writer does not report a failed write (on a full disk it leaves truncated files and returns
+    normally), so a model is only swapped in once its files are whole."""
+    import errno
+
+    if _binary_model_complete(folder):
+        return
+    st = os.statvfs(folder)
+    size = sum(f.stat().st_size for f in folder.iterdir())
+    if st.f_bavail * st.f_frsize < max(size, 1 << 20):  # (nearly) no space left: that is why
+        raise OSError(errno.ENOSPC, "No space left on device (the new checkpoint could not be written whole)")
+    raise OSError(errno.EIO, f"the model written to {folder} is incomplete")
 
 
 def read_report(out_dir: Path) -> dict[str, Any]:
