@@ -206,3 +206,65 @@ def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browse
     assert r1 > r0
     assert p1 > 1.2 * p0 > 0, shots
     assert "999.png" in text  # the per-view status list shows every view, the failed one too
+
+
+def test_retry_pass_registers_views_the_main_loop_left(scene, full_run, tmp_path):
+    """A sparse pair graph (one neighbour, no file-order neighbours) leaves views unregistered after the main
+    loop; the retry pass matches them to more registered views and registers them, correctly."""
+    _, gt = scene
+    cfg = _fast_config()
+    cfg.mapper.num_neighbors = 1
+    cfg.mapper.sequential_neighbors = 0
+
+    def run(out, **kw):
+        (out / "cache").mkdir(parents=True, exist_ok=True)
+        if not (out / "cache" / "matches").exists():  # the full run's matches (this test is about the mapper)
+            shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
+        return _run(scene, out, cfg, resume=True, **kw)
+
+    cfg.mapper.retry_rounds = 0
+    without = run(tmp_path / "no_retry")
+    assert without.num_registered < len(gt["images"]) - 1, "the sparse graph should leave views for the retry"
+    assert without.report["retry"] == []
+    cfg.mapper.retry_rounds = 3
+    res = run(tmp_path / "retry")
+    assert res.num_registered == len(gt["images"])
+    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
+    assert ev["RRA@5"] >= 0.95 and ev["rot_err_aligned_max"] < 2.0, ev["rot_err_aligned"]
+    rounds = res.report["retry"]
+    added = {n for r in rounds for n in r["registered"]}
+    assert added and added <= set(rounds[0]["failed"])
+    assert res.report["pairs"] > without.report["pairs"]
+    # resuming the folder rebuilds the same graph (retry pairs appended) and keeps the model
+    again = run(tmp_path / "retry")
+    assert again.num_registered == res.num_registered
+
+
+def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
+    """The pose veto's measure: ~all model points fall on the object's silhouette from a registered view's pose
+    (occluders included), far fewer from a pose a few degrees off."""
+    from types import SimpleNamespace
+
+    from popesfm.sfm.mapper import MapperConfig, _silhouette_agreement
+    from popesfm.sfm.state import OutputLayout
+    from popesfm.sfm.views import View
+    from scipy.spatial.transform import Rotation
+
+    rec = full_run.reconstruction
+    run = SimpleNamespace(rec=rec, cfg=SimpleNamespace(mapper=MapperConfig()))
+    thr = MapperConfig().min_silhouette_agreement
+    checked = 0
+    for img in rec.images.values():
+        if not img.has_pose or img.name == full_run.report["prompt"]["name"]:
+            continue
+        v = View(name=img.name, path=Path(img.name), width=0, height=0, K=np.eye(3),
+                 mask_path=OutputLayout(full_run.out_dir).mask_path(img.name))
+        T = img.cam_from_world().matrix()
+        cam = rec.camera(img.camera_id)
+        assert _silhouette_agreement(run, v, T, cam) >= thr
+        off = T.copy()
+        off[:, :3] = Rotation.from_euler("y", 8, degrees=True).as_matrix() @ T[:, :3]
+        off[:, 3] = Rotation.from_euler("y", 8, degrees=True).as_matrix() @ T[:, 3]
+        assert _silhouette_agreement(run, v, off, cam) < thr - 0.1
+        checked += 1
+    assert checked >= 5

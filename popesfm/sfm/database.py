@@ -51,6 +51,9 @@ def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches
     ``cameras`` maps ``view.camera_key`` -> pycolmap.Camera (camera_id set); view ``image_id`` s are
     assigned here (1-based, in list order, deterministic so a resumed run gets the same ids).
     Returns per-pair statistics keyed by view-index pairs.
+
+    Pairs are read in the dict's order: keypoint ids depend on it (ids are only appended), so a database
+    rebuilt with extra pairs *appended* (the mapper's retry pass) keeps every earlier keypoint's id.
     """
     import pycolmap
 
@@ -62,7 +65,7 @@ def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches
     db_path.parent.mkdir(parents=True, exist_ok=True)
     stores = [KeypointStore(cell_size=cell_size) for _ in views]
     pair_ids: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-    for (i, j), m in sorted(pair_matches.items()):
+    for (i, j), m in pair_matches.items():
         if len(m) == 0:
             continue
         ia = stores[i].add(m.kpts0)

@@ -82,8 +82,8 @@ class MapperConfig:
     retry_rounds: int = 3
     retry_neighbors: int = 8
     # A PnP pose is registered only if at least this fraction of the model's points, seen from it, project
-    # onto the view's object mask (dilated by 1 % of the diagonal); 0 = off.
-    min_silhouette_agreement: float = 0.97
+    # into the convex hull of the view's object mask (dilated by 1 % of the diagonal); 0 = off.
+    min_silhouette_agreement: float = 0.975
     camera_model: str = "SIMPLE_RADIAL"
     use_background: bool = False  # also match the static background (not object-centric)
     seed: int = 0
@@ -307,6 +307,8 @@ class _Run:
         self.cache = None
         self.seconds: dict[str, float] = {}
         self._models: dict[str, Any] = {}
+        self.descs = None  # global descriptors, one row per entry of ``all`` (None: not computed)
+        self.pair_stats: dict = {}  # (i, j) -> database.PairStats of the current correspondence graph
 
     # ---------------------------------------------------------------- helpers
     def stage(self, name: str, view: str | None = None, image=None, mask=None) -> None:
@@ -557,9 +559,13 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
     if descs is not None:
         full = np.zeros((len(run.all), descs.shape[1]), np.float32)
         full[active] = descs
+    run.descs = full
     sub_pairs = select_pairs(len(active), None if descs is None else descs, k, prompt_index=0,
                              sequential=mc.sequential_neighbors)
     pairs = [(active[a], active[b]) for a, b in sub_pairs]
+    # pairs an earlier (interrupted) run's retry pass added: appended, as then, so keypoint ids match
+    seen = set(pairs)
+    pairs += [p for p in _saved_retry_pairs(run, active) if p not in seen]
     out: dict[tuple[int, int], Any] = {}
     matcher = None
     for n, (i, j) in enumerate(pairs):
@@ -770,6 +776,10 @@ def _incremental(run: _Run) -> None:
         for iid in nxt:
             v = by_id[iid]
             run.stage("register", v.name)
+            veto = _pose_veto(run, v)
+            if veto:  # PnP would accept a pose that contradicts the view's object mask: do not register
+                v.info["vetoed"] = veto
+                continue
             if run.mapper.register_next_image(opts, iid):
                 registered_id = iid
                 break
@@ -778,6 +788,11 @@ def _incremental(run: _Run) -> None:
             break
         v = by_id[registered_id]
         v.status, v.reason = "registered", ""
+        v.info.pop("vetoed", None)
+        img = run.rec.image(registered_id)
+        v.info["silhouette_agreement"] = round(_silhouette_agreement(run, v, img.cam_from_world().matrix(),
+                                                                     run.rec.camera(img.camera_id)), 4)
+        v.info["registration_order"] = int(run.rec.num_reg_images())
         t = time.time()
         run.stage("triangulate", v.name)
         run.mapper.triangulate_image(tri, registered_id)
@@ -794,11 +809,271 @@ def _incremental(run: _Run) -> None:
         run.checkpoint()
 
 
+def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera) -> float:
+    """Fraction of the model's 3-D points that, seen from ``cam_from_world``, lie in front of the camera and
+    project inside the convex hull of ``v``'s object mask, dilated by 1 % of the image diagonal, among those
+    that project into the image or lie behind the camera (nan without a mask or points).
+
+    The model's points are on the object (matching is restricted to the masks), so from a right pose they
+    all fall on the object's silhouette; a pose PnP found from a repeated or mirror-symmetric structure
+    (lego seen from the back matched to its front) puts part of them off it.  The convex hull, not the
+    mask itself, so that points hidden by an occluder in this view (cut out of its mask) still count as on
+    the object."""
+    import cv2
+
+    if run.cfg.mapper.use_background or run.rec.num_points3D() == 0:
+        return float("nan")
+    m = v.load_mask()
+    if m is None or not m.any():
+        return float("nan")
+    cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    mask = np.zeros(m.shape, np.uint8)
+    cv2.fillPoly(mask, [cv2.convexHull(np.concatenate(cs))], 1)
+    xyz = np.array([p.xyz for p in run.rec.points3D.values()])
+    T = np.asarray(cam_from_world, float)
+    pc = xyz @ T[:, :3].T + T[:, 3]
+    front = pc[:, 2] > 1e-9
+    if not np.any(front):
+        return 0.0
+    uv = camera.img_from_cam(pc[front])
+    h, w = mask.shape
+    r = max(2, int(round(0.01 * np.hypot(h, w))))
+    dil = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    u, vv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
+    inside = int(np.sum(dil[vv[ok], u[ok]]))
+    # points beyond the image border (an object larger than the frame) tell nothing; behind the camera: off
+    return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
+
+
+def _pnp(run: _Run, v: View):
+    """The absolute pose PnP gives ``v`` now (as the mapper's registration: same thresholds):
+    (result dict or None, number of 2D-3D correspondences)."""
+    import copy
+
+    import pycolmap
+
+    mc = run.cfg.mapper
+    pts2, pts3 = [], []
+    img = run.rec.image(v.image_id)
+    graph = run.cache.correspondence_graph
+    for idx, p2 in enumerate(img.points2D):
+        for c in graph.extract_correspondences(v.image_id, idx):
+            other = run.rec.image(c.image_id)
+            if not other.has_pose:
+                continue
+            q = other.points2D[c.point2D_idx]
+            if q.has_point3D():
+                pts2.append(p2.xy)
+                pts3.append(run.rec.point3D(q.point3D_id).xyz)
+                break
+    if len(pts2) < 4:
+        return None, len(pts2)
+    eo = pycolmap.AbsolutePoseEstimationOptions()
+    eo.ransac.max_error = mc.abs_pose_max_error
+    eo.ransac.random_seed = mc.seed
+    ro = pycolmap.AbsolutePoseRefinementOptions()
+    refine = v.intrinsics_source != "given"
+    ro.refine_focal_length = refine
+    ro.refine_extra_params = refine
+    cam = copy.copy(run.rec.camera(img.camera_id))  # refinement may change it: not the model's
+    res = pycolmap.estimate_and_refine_absolute_pose(np.array(pts2), np.array(pts3), cam, eo, ro)
+    if res is not None:
+        res["camera"] = cam
+    return res, len(pts2)
+
+
+def _pose_veto(run: _Run, v: View) -> str:
+    """Why the pose PnP would give ``v`` must not be registered (its mask contradicts it), or ""."""
+    mc = run.cfg.mapper
+    if mc.min_silhouette_agreement <= 0:
+        return ""
+    try:
+        res, n = _pnp(run, v)
+    except Exception as exc:  # the check must never break the run; the mapper's own PnP decides
+        log.debug("pose veto: %s", exc)
+        return ""
+    if res is None:
+        return ""
+    n_in = int(np.sum(res["inlier_mask"]))
+    if n_in < mc.abs_pose_min_inliers or n_in < mc.abs_pose_min_inlier_ratio * n:
+        return ""  # the mapper rejects it anyway (and reports its own reason)
+    agree = _silhouette_agreement(run, v, res["cam_from_world"].matrix(), res["camera"])
+    if np.isfinite(agree) and agree < mc.min_silhouette_agreement:
+        return (f"PnP pose ({n_in} inliers) rejected: only {100 * agree:.1f}% of the model's points project "
+                f"onto the object's silhouette (< {100 * mc.min_silhouette_agreement:.1f}%; a repeated or "
+                f"symmetric structure matched to the wrong side?)")
+    return ""
+
+
 def _global_refine(run: _Run, opts, tri) -> None:
     _bundle(run, None, "global bundle adjustment")
     run.mapper.retriangulate(tri)
     run.mapper.complete_and_merge_tracks(tri)
     run.mapper.filter_points(opts)
+
+
+# --------------------------------------------------------------------------------------------------
+# Retry pass: failed views against more registered views
+# --------------------------------------------------------------------------------------------------
+
+def _retry_file(run: _Run) -> Path:
+    return run.layout.cache / "retry_pairs.json"
+
+
+def _saved_retry_pairs(run: _Run, active: list[int]) -> list[tuple[int, int]]:
+    """The retry pairs an earlier run of this output folder added (in their order), among ``active`` views."""
+    import json
+
+    f = _retry_file(run)
+    if not f.is_file():
+        return []
+    try:
+        names = json.loads(f.read_text())
+    except ValueError:
+        return []
+    index = {run.all[i].name: i for i in active}
+    out = []
+    for a, b in names:
+        if a in index and b in index:
+            i, j = sorted((index[a], index[b]))
+            out.append((i, j))
+    return out
+
+
+def _retry_pairs(run: _Run, failed: list[int], matched) -> list[tuple[int, int]]:
+    """New pairs for the retry pass: each failed view with up to ``retry_neighbors`` registered views it is
+    not matched with yet, nearest first.  Nearest = smallest angle, seen from the object (the points'
+    median), between the registered view's centre and that of the registered view the failed one shares
+    the most verified matches with; without such a partner, by descriptor similarity (else file order)."""
+    mc = run.cfg.mapper
+    rec = run.rec
+    reg = [i for i, v in enumerate(run.all) if v.status == "registered" and rec.exists_image(v.image_id)
+           and rec.image(v.image_id).has_pose]
+    if not reg or mc.retry_neighbors <= 0:
+        return []
+    if rec.num_points3D() > 0:
+        centre = np.median(np.array([p.xyz for p in rec.points3D.values()]), axis=0)
+    else:
+        centre = np.mean([rec.image(run.all[i].image_id).projection_center() for i in reg], axis=0)
+    dirs = {}
+    for i in reg:
+        d = rec.image(run.all[i].image_id).projection_center() - centre
+        dirs[i] = d / max(np.linalg.norm(d), 1e-12)
+    out: list[tuple[int, int]] = []
+    for f in failed:
+        cand = [j for j in reg if not run.all[j].is_prompt and (min(f, j), max(f, j)) not in matched]
+        if not cand:
+            continue
+        partners = [(st.num_inliers, j) for j in reg for key in [(min(f, j), max(f, j))]
+                    if (st := run.pair_stats.get(key)) is not None and st.num_inliers >= mc.min_pair_inliers]
+        if partners:
+            p = max(partners)[1]
+            cand.sort(key=lambda j: -float(dirs[j] @ dirs[p]))
+        elif run.descs is not None:
+            cand.sort(key=lambda j: -float(run.descs[f] @ run.descs[j]) / max(
+                float(np.linalg.norm(run.descs[f]) * np.linalg.norm(run.descs[j])), 1e-12))
+        else:
+            cand.sort(key=lambda j: abs(j - f))
+        for j in cand[: mc.retry_neighbors]:
+            key = (min(f, j), max(f, j))
+            if key not in out:
+                out.append(key)
+    return out
+
+
+def _sync_keypoints(rec, db) -> None:
+    """Give every image of ``rec`` the keypoints of ``db``: the database's ids extend the model's (ids are
+    only appended), so earlier observations keep their index; positions take the database's values."""
+    import pycolmap
+
+    for iid, img in rec.images.items():
+        kp = np.asarray(db.read_keypoints(iid), np.float64)[:, :2]
+        pts = img.points2D
+        n = len(pts)
+        if len(kp) < n:
+            raise ReconstructError(f"{img.name}: the model has {n} keypoints, cache/database.db only {len(kp)}; "
+                                   f"the cache does not belong to this model (start again with --overwrite)")
+        for k in range(n):
+            pts[k].xy = kp[k]
+        for k in range(n, len(kp)):
+            pts.append(pycolmap.Point2D(kp[k]))
+
+
+def _open_graph(run: _Run, db_path: Path, cameras: dict, pair_matches: dict) -> dict:
+    """(Re)write the database from ``pair_matches`` (in order) and load its correspondence graph."""
+    import pycolmap
+
+    from .database import build_database
+
+    mc = run.cfg.mapper
+    if getattr(run, "db", None) is not None:
+        run.db.close()
+    stats = build_database(db_path, run.all, cameras, pair_matches, mc.cell_size, mc.min_pair_inliers,
+                           mc.pair_max_error)
+    run.pair_stats = stats
+    run.report["pair_stats"] = {f"{run.all[i].name}|{run.all[j].name}": [s.num_matches, s.num_inliers]
+                                for (i, j), s in stats.items()}
+    run.db = pycolmap.Database.open(str(db_path))
+    copt = pycolmap.DatabaseCacheOptions()
+    copt.min_num_matches = mc.min_pair_inliers
+    run.cache = pycolmap.DatabaseCache.create(run.db, copt)
+    return stats
+
+
+def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -> None:
+    """After the main loop: match the failed views to more registered views, append those pairs to the
+    correspondence graph, register again; repeat while views get added (``mapper.retry_*``)."""
+    import json
+
+    import pycolmap
+
+    from .matching import match_views
+    from .state import atomic_write_json
+
+    mc = run.cfg.mapper
+    opts, tri = _mapper_options(run), _tri_options()
+    log_ = run.report.setdefault("retry", [])
+    for _ in range(max(0, mc.retry_rounds)):
+        failed = [i for i, v in enumerate(run.all) if not v.is_prompt and v.status == "detected"]
+        if not failed:
+            break
+        new = _retry_pairs(run, failed, set(pair_matches))
+        if not new:
+            break
+        t = time.time()
+        matcher = None
+        for n, (i, j) in enumerate(new):
+            a, b = run.all[i], run.all[j]
+            if not (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file():
+                run.stage(f"retry: match {n + 1}/{len(new)}", b.name)
+                matcher = matcher or run.matcher
+            pair_matches[(i, j)] = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
+                                               object_centric=not mc.use_background, cache_dir=run.layout.cache)
+            for k in (i, j):
+                if k in failed:
+                    run.all[k].info["retry_pairs"] = run.all[k].info.get("retry_pairs", 0) + 1
+        run.timed("match", t)
+        prev = json.loads(_retry_file(run).read_text()) if _retry_file(run).is_file() else []
+        atomic_write_json(_retry_file(run), prev + [[run.all[i].name, run.all[j].name] for i, j in new])
+        t = time.time()
+        run.stage("retry: verify pairs")
+        run.mapper.end_reconstruction(False)  # drops the unregistered images; the next begin re-adds them
+        _open_graph(run, db_path, cameras, pair_matches)
+        _sync_keypoints(run.rec, run.db)
+        run.mapper = pycolmap.IncrementalMapper(run.cache)
+        run.mapper.begin_reconstruction(run.rec)
+        run.timed("verify", t)
+        run.report["pairs"] = len(pair_matches)
+        before = {v.name for v in run.views if v.status == "registered"}
+        _incremental(run)
+        added = [v.name for v in run.views if v.status == "registered" and v.name not in before]
+        log_.append({"round": len(log_) + 1, "failed": [run.all[i].name for i in failed], "pairs": len(new),
+                     "registered": added, "seconds": round(time.time() - t, 2)})
+        if not added:
+            break
+        _global_refine(run, opts, tri)
+        run.checkpoint()
 
 
 def _write_ply(run: _Run) -> None:
@@ -872,7 +1147,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         raise ReconstructError(f"the object was not found in any of the {len(run.views)} views ({reasons}"
                                f"{'; ...' if len(run.views) > 3 else ''}); details in {layout.report}")
     pair_matches = _match(run)
-    from .database import build_database, make_camera
+    from .database import make_camera
 
     t = time.time()
     run.stage("verify pairs")
@@ -882,24 +1157,18 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
             cameras[v.camera_key] = make_camera("PINHOLE" if v.is_prompt else cfg.mapper.camera_model,
                                                 v.width, v.height, v.K, len(cameras) + 1)
     db_path = layout.cache / "database.db"
-    stats = build_database(db_path, run.all, cameras, pair_matches, cfg.mapper.cell_size,
-                           cfg.mapper.min_pair_inliers, cfg.mapper.pair_max_error)
-    run.report["pair_stats"] = {f"{run.all[i].name}|{run.all[j].name}": [s.num_matches, s.num_inliers]
-                                for (i, j), s in stats.items()}
+    stats = _open_graph(run, db_path, cameras, pair_matches)
     for (i, j), s in stats.items():
         if i == 0:
             run.all[j].info["prompt_matches"] = [s.num_matches, s.num_inliers]
     run.timed("verify", t)
     import pycolmap
 
-    run.db = pycolmap.Database.open(str(db_path))
-    copt = pycolmap.DatabaseCacheOptions()
-    copt.min_num_matches = cfg.mapper.min_pair_inliers
-    run.cache = pycolmap.DatabaseCache.create(run.db, copt)
     resumed = False
     if resume and (layout.sparse / "images.bin").is_file():
         rec = pycolmap.Reconstruction(str(layout.sparse))
         run.rec = rec
+        _sync_keypoints(rec, run.db)  # the database may hold more keypoints (retry pairs) than the checkpoint
         run.mapper = pycolmap.IncrementalMapper(run.cache)
         run.mapper.begin_reconstruction(rec)
         for v in run.all:
@@ -922,6 +1191,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     _incremental(run)
     opts, tri = _mapper_options(run), _tri_options()
     _global_refine(run, opts, tri)
+    _retry_failed(run, pair_matches, cameras, db_path)
     _global_refine(run, opts, tri) if run.rec.num_reg_images() > 2 else None
     _finalise_failures(run)
     run.stage("write")
@@ -950,7 +1220,9 @@ def _finalise_failures(run: _Run) -> None:
         if run.mapper is None:
             v.status, v.reason = "failed", "not reconstructed: " + run.report.get("bootstrap", {}).get("reason", "")
         else:
-            v.status, v.reason = "failed", _failure_reason(run, v)
+            v.status, v.reason = "failed", v.info.pop("vetoed", "") or _failure_reason(run, v)
+            if v.info.get("retry_pairs"):
+                v.reason += f" (after the retry pass: matched to {v.info['retry_pairs']} more registered views)"
 
 
 def _config_dict(cfg: ReconstructConfig) -> dict:
