@@ -211,7 +211,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     except (FileNotFoundError, NotADirectoryError, PermissionError) as exc:
         raise UserError(str(exc)) from None
     except (OSError, RuntimeError) as exc:
-        if _disk_full(exc):
+        if _disk_full(exc, out):
             raise UserError(f"disk full while writing {out} ({_first_line(exc)}); the previous checkpoint is "
                             f"intact: free some space and run again with --resume", code=EXIT_FAILURE) from None
         if isinstance(exc, OSError) and exc.filename:  # e.g. an unwritable --out
@@ -236,14 +236,21 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         sys.exit(EXIT_FAILURE)
 
 
-def _disk_full(exc: BaseException) -> bool:
+def _disk_full(exc: BaseException, out=None) -> bool:
     """A write failed because the disk (or the quota, or the file size limit) is full."""
     import errno
+    import os
 
     if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
         return True
     msg = str(exc).lower()  # SQLite (the COLMAP database) and C++ writers say it in words
-    return "disk is full" in msg or "no space left" in msg
+    if "disk is full" in msg or "no space left" in msg:
+        return True
+    try:  # pycolmap's "No registered database factory succeeded" hides SQLite's reason: look at the disk
+        st = os.statvfs(out)
+        return st.f_bavail * st.f_frsize < (1 << 20)
+    except (OSError, TypeError):
+        return False
 
 
 def _first_line(exc: BaseException) -> str:

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from PIL import Image
 
 
@@ -220,3 +222,135 @@ def test_messy_folder_per_view_status(messy_run, name, status, reason):
     gt = {im["name"].replace("005.png", "005.jpg"): (im["R"], im["t"]) for im in r["gt"]["images"]}
     ev = evaluate_poses(poses_of(rec), gt)
     assert ev["rot_err_aligned"][name] < 3.0, ev["rot_err_aligned"]  # 320x240 images: about 1-2 deg
+
+
+def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
+    """A 3200x2400 view reaches the detector at mapper.max_image_side (1600) px with its K scaled; the mask,
+    box and intrinsics it leaves are in the original pixels."""
+    from types import SimpleNamespace
+
+    from popesfm.io import load_mask
+    from popesfm.sfm import mapper as M
+
+    images = tmp_path / "images"
+    images.mkdir()
+    yy, xx = np.mgrid[0:2400, 0:3200]
+    big = np.dstack([(xx // 16 % 200), (yy // 16 % 200), np.full_like(xx, 60)]).astype(np.uint8)
+    big[1000:1800, 2000:2800] = 255  # the object, box (2000, 1000, 2800, 1800)
+    Image.fromarray(big).save(images / "big.png", compress_level=1)
+    _img(images / "small.png", (320, 240))
+    prompt = tmp_path / "prompt.png"
+    _img(prompt, (64, 64))
+    run = M._Run(M._prepare_out(tmp_path / "out", False, False), M.ReconstructConfig())
+    run.prompt, run.views, _ = M._views_from_inputs(images, prompt, None, None)
+    run.all = [run.prompt] + run.views
+    run.report["images_dir"] = str(images)
+    seen = []
+
+    class Detector:  # stands in for the models: finds the white square in whatever size it is given
+        def prepare_prompt(self, img, K, mask):
+            return SimpleNamespace(mask=np.ones(img.shape[:2], bool))
+
+        def detect(self, prompt_img, prompt_mask, image, K_prompt=None, K_target=None, prompt=None):
+            seen.append((image.shape[:2], np.asarray(K_target).copy()))
+            return SimpleNamespace(ok=True, mask=image.min(axis=2) == 255, score=1.0, reason="")
+
+    run._models["detector"] = Detector()
+    M._detect(run, None)
+    v = next(v for v in run.views if v.name == "big.png")
+    (shape, K), (shape_small, K_small) = seen  # files in name order: big.png, small.png
+    assert shape == (1200, 1600) and shape_small == (240, 320)
+    assert np.allclose(K[:2], v.K[:2] * 0.5) and np.allclose(K_small, run.views[1].K)
+    assert (v.width, v.height) == (3200, 2400) and v.K[0, 2] == 1600  # the view keeps its own pixels
+    mask = load_mask(v.mask_path)
+    assert mask.shape == (2400, 3200)
+    assert np.allclose(v.box, [2000, 1000, 2800, 1800], atol=2), v.box
+    assert v.info["detected_at"] == [1600, 1200]
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_randomly_corrupted_view_never_crashes_reconstruct(tmp_path_factory, data):
+    """Corrupted bytes in one view: reconstruct gives that view a one-line status and goes on (here up to its
+    one-line 'object not found' end, since every mask is empty: no models needed)."""
+    from popesfm.sfm.mapper import ReconstructError, reconstruct
+
+    root = tmp_path_factory.mktemp("corrupt")
+    images, masks = root / "images", root / "masks"
+    images.mkdir()
+    masks.mkdir()
+    for i in range(2):
+        _img(images / f"{i:03d}.png")
+        Image.fromarray(np.zeros((48, 64), np.uint8)).save(masks / f"{i:03d}.png")
+    fmt = data.draw(st.sampled_from(["PNG", "JPEG", "BMP", "TIFF"]))
+    import io
+
+    buf = io.BytesIO()
+    Image.open(images / "000.png").save(buf, format=fmt)
+    raw = bytearray(buf.getvalue())
+    for _ in range(data.draw(st.integers(0, 12))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    raw = raw[: data.draw(st.integers(1, len(raw)))]
+    bad = images / f"bad.{fmt.lower()}"
+    bad.write_bytes(bytes(raw))
+    Image.fromarray(np.zeros((48, 64), np.uint8)).save(masks / "bad.png")
+    prompt = root / "prompt.png"
+    _img(prompt, (32, 32))
+    with pytest.raises(ReconstructError) as exc:
+        reconstruct(images, prompt, root / "out", masks=masks)
+    assert "\n" not in str(exc.value)
+    if exc.value.code == 2:  # only possible when the corrupt file left fewer than 2 views
+        assert "need at least 2 views" in str(exc.value)
+        return
+    assert exc.value.code == 1 and "not found in any" in str(exc.value)
+    report = json.loads((root / "out" / "report.json").read_text())
+    entry = next(v for v in report["views"] if v["name"] == bad.name)
+    assert entry["status"] == "failed" and entry["reason"] and "\n" not in entry["reason"], entry
+
+
+def _rotation_only_scene(root: Path, n: int = 4):
+    """Views (and the prompt, a crop of one more) all taken from one camera centre, turning only."""
+    import cv2
+
+    from popesfm.synthetic import SceneConfig, intrinsics, look_at, make_scene
+
+    scene = make_scene(SceneConfig(seed=1, width=320, height=240))
+    K = intrinsics(320, 240)
+    C = np.array([2.8, 1.6, 2.2])
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    offsets = [(0.15 * np.cos(a), 0.15 * np.sin(a), 0.1 * np.sin(2 * a)) for a in np.linspace(0, 2 * np.pi, n + 1)]
+    for i, off in enumerate(offsets):
+        R, t = look_at(C, off, roll_deg=4.0 * i)
+        rgb, _, _ = scene.render(K, R, t, 320, 240)
+        vis, _, _ = scene.visibility(K, R, t, 320, 240)
+        if i < n:
+            cv2.imwrite(str(root / "images" / f"{i:03d}.png"), rgb[:, :, ::-1])
+            cv2.imwrite(str(root / "masks" / f"{i:03d}.png"), vis.astype(np.uint8) * 255)
+        else:  # the prompt: a tight crop of the object, its K shifted with it
+            ys, xs = np.nonzero(vis)
+            x0, y0, x1, y1 = max(0, xs.min() - 6), max(0, ys.min() - 6), xs.max() + 7, ys.max() + 7
+            cv2.imwrite(str(root / "prompt.png"), rgb[y0:y1, x0:x1, ::-1])
+            cv2.imwrite(str(root / "masks" / "prompt.png"), vis[y0:y1, x0:x1].astype(np.uint8) * 255)
+            Kp = K.copy()
+            Kp[0, 2] -= x0
+            Kp[1, 2] -= y0
+    return K, Kp
+
+
+def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path):
+    """Every camera at one place: nothing can be triangulated; the run says so in one line (exit 1), with
+    every view's reason in report.json."""
+    from _messy import kstr
+
+    K, Kp = _rotation_only_scene(tmp_path)
+    rc, out, err = _run(["reconstruct", str(tmp_path / "images"), "--prompt", str(tmp_path / "prompt.png"),
+                         "--out", str(tmp_path / "out"), "--masks", str(tmp_path / "masks"), "--quiet",
+                         "--intrinsics", kstr(K), "--prompt-intrinsics", kstr(Kp),
+                         "--set", "mapper.num_neighbors=2"], tmp_path)
+    assert "Traceback" not in err + out
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert rc == 1 and len(lines) == 1 and lines[0].startswith("popesfm: error:"), (rc, err)
+    assert "parallax" in lines[0] or "rotation" in lines[0], lines[0]
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["finished"] and all(v["status"] == "failed" and v["reason"] for v in report["views"])

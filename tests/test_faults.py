@@ -193,3 +193,83 @@ def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
     assert len(reg) == report["totals"]["registered"] >= 2
     assert reg == {v["name"] for v in report["views"] if v["status"] == "registered"}
     assert len(reg) < 8  # it did run out of space before the end
+
+
+# ------------------------------------------------------------------------------------- kill -9, resume
+def _registered(out: Path) -> tuple[int, bool]:
+    """(views registered, finished) from OUT/report.json; (-1, False) while it does not exist yet."""
+    try:
+        r = json.loads((out / "report.json").read_text())  # atomic writes: never half a file
+    except FileNotFoundError:
+        return -1, False
+    return int(r["totals"]["registered"]), bool(r["finished"])
+
+
+def _kill_when(proc: subprocess.Popen, cond, timeout: float = 300) -> bool:
+    """SIGKILL ``proc`` as soon as ``cond()`` holds (polled every 10 ms); False when it ended first."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if cond():
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.01)
+    proc.kill()
+    raise TimeoutError("the condition never held")
+
+
+@pytest.mark.slow
+def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
+    """kill -9 during matching, resume, kill -9 after 3 registered views, resume: same views and poses as a
+    run that was never interrupted; nothing computed before a kill is computed again."""
+    from popesfm.eval.reconstruction import evaluate_poses, poses_of
+    from popesfm.sfm.state import load_output
+    from popesfm.synthetic import SceneConfig, generate_scene, load_gt
+
+    scene = tmp_path / "scene"
+    generate_scene(scene, SceneConfig(views=8, seed=1, width=320, height=240, elevation_deg=(25, 40)))
+    gt = load_gt(scene)
+    args = lambda out, *extra: ["reconstruct", str(scene / "images"), "--prompt", str(scene / "prompt.png"),  # noqa
+                                "--out", str(out), "--masks", str(scene / "gt_masks"), "--quiet",
+                                "--intrinsics", kstr(gt["images"][0]["K"]),
+                                "--prompt-intrinsics", kstr(gt["prompt"]["K"]),
+                                "--set", "mapper.num_neighbors=3", *extra]
+    env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
+    ref = tmp_path / "ref"
+    rc, _, err = run_cli(args(ref), tmp_path, env=env)
+    assert rc == 0, err[-2000:]
+    rec_ref, rep_ref = load_output(ref)
+
+    out = tmp_path / "out"
+    popen = lambda *extra: subprocess.Popen([sys.executable, "-m", "popesfm", *args(out, *extra)], cwd=tmp_path,  # noqa
+                                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    matches = out / "cache" / "matches"
+    # 1. killed in the middle of matching
+    p = popen()
+    assert _kill_when(p, lambda: len(list(matches.glob("*__*.npz"))) >= 6), p.stderr.read()[-2000:]
+    done = {f: f.stat().st_mtime_ns for f in matches.glob("*.npz") if not f.name.endswith(".tmp.npz")}
+    for f in done:  # every cached match is whole (written to a temp file, then renamed)
+        with np.load(f) as d:
+            assert d["kpts0"].shape == d["kpts1"].shape
+    # 2. resumed, killed again after 3 registered views
+    p = popen("--resume")
+    assert _kill_when(p, lambda: _registered(out)[0] >= 3), "finished before it could be killed"
+    rec, report = load_output(out)  # a valid output folder: the model loads, the report parses
+    assert report["finished"] is False
+    in_model = sum(im.has_pose for im in rec.images.values()) - 1  # without the prompt
+    assert report["totals"]["registered"] >= 3
+    assert in_model - report["totals"]["registered"] in (0, 1)  # killed between the model and the report
+    for f, mtime in done.items():  # matched before the first kill: not computed again
+        assert f.stat().st_mtime_ns == mtime, f
+    # 3. resumed to the end
+    rc, _, err = run_cli(args(out, "--resume"), tmp_path, env=env)
+    assert rc == 0 and "Traceback" not in err, err[-2000:]
+    rec_res, rep_res = load_output(out)
+    assert rep_res["finished"] is True and rep_res["resumed"] >= 1
+    reg = lambda rep: {v["name"] for v in rep["views"] if v["status"] == "registered"}  # noqa: E731
+    assert reg(rep_res) == reg(rep_ref)
+    ev = evaluate_poses(poses_of(rec_res), poses_of(rec_ref))  # the uninterrupted run as the reference
+    assert ev["rot_err_aligned_max"] < 0.5, ev["rot_err_aligned"]
+    assert ev["ATE_rel"] < 0.01
