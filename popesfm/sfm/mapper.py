@@ -8,14 +8,16 @@ The loop, in the order it runs (each step a short function below)::
     match   = matcher on the object crops, back to full-image pixels                       [cached]
     db      = quantised keypoints + matches + verified two-view geometries                 (database)
     init    = POPE two-view pose prompt <-> best view, triangulate                         (twoview)
-    loop    { next-best view -> PnP -> triangulate -> local GTSAM BA -> filter -> checkpoint }
+    loop    { next-best view -> PnP -> silhouette veto -> triangulate -> local GTSAM BA -> filter -> checkpoint }
+    retry   = failed views x more registered views: match, append to the graph, loop again  [cached]
     finish  = global GTSAM BA, retriangulate, filter, write OUT/                           (state)
 
 The correspondence graph, next-best-view selection (most visible 3-D points), PnP registration
 (LO-RANSAC + refinement, as ``pycolmap.estimate_and_refine_absolute_pose``), track continuation,
 merging and filtering are pycolmap's ``IncrementalMapper``; bundle adjustment is GTSAM
 (:mod:`popesfm.geometry.bundle`).  Views that fail are retried each time the model has grown (up to
-``max_reg_trials``) and keep a precise reason.
+``max_reg_trials``); after the main loop the retry pass matches them to more registered views and tries
+again (``retry_rounds``, ``retry_neighbors``); a view that still fails keeps a precise reason.
 
 Poses in the output follow pycolmap: ``cam_from_world`` (OpenCV axes); the world frame is the prompt
 camera's frame (its pose is the identity) and the unit of length is the distance between the prompt
