@@ -273,3 +273,16 @@ def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
     ev = evaluate_poses(poses_of(rec_res), poses_of(rec_ref))  # the uninterrupted run as the reference
     assert ev["rot_err_aligned_max"] < 0.5, ev["rot_err_aligned"]
     assert ev["ATE_rel"] < 0.01
+
+
+# ------------------------------------------------------------------------------------------ viewer host
+def test_viewer_listens_on_localhost_only_by_default():
+    import psutil
+
+    from popesfm.viewer import LiveViewer
+
+    with LiveViewer(port=0, verbose=False) as live:
+        port = live.port
+        mine = [c for c in psutil.Process().net_connections(kind="inet")
+                if c.status == psutil.CONN_LISTEN and c.laddr.port == port]
+    assert mine and all(c.laddr.ip == "127.0.0.1" for c in mine), mine
