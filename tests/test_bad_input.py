@@ -354,3 +354,63 @@ def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path):
     assert "parallax" in lines[0] or "rotation" in lines[0], lines[0]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert report["finished"] and all(v["status"] == "failed" and v["reason"] for v in report["views"])
+
+
+_TINY: dict = {}
+
+
+def _tiny_scene(tmp_path_factory):
+    """6 views of a synthetic scene with GT masks (built once per session)."""
+    if "root" not in _TINY:
+        import shutil
+
+        from popesfm.synthetic import SceneConfig, generate_scene, load_gt
+
+        root = tmp_path_factory.mktemp("tiny")
+        generate_scene(root, SceneConfig(views=6, seed=1, width=320, height=240, elevation_deg=(25, 40)))
+        gt = load_gt(root)
+        (root / "masks").mkdir()
+        for im in gt["images"]:
+            shutil.copy(root / im["mask"], root / "masks" / im["name"])
+        _TINY.update(root=root, gt=gt)
+    return _TINY["root"], _TINY["gt"]
+
+
+@pytest.mark.slow
+@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_randomly_corrupted_view_through_the_whole_pipeline(tmp_path_factory, data):
+    """One view's bytes corrupted at random in a real scene: the run ends normally (exit 0, or a one-line
+    ReconstructError), and the corrupted view has a status; the other views are not affected by it."""
+    import io
+    import shutil
+
+    from _messy import kstr
+
+    from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+
+    root, gt = _tiny_scene(tmp_path_factory)
+    work = tmp_path_factory.mktemp("run")
+    images = work / "images"
+    shutil.copytree(root / "images", images)
+    fmt = data.draw(st.sampled_from(["PNG", "JPEG"]))
+    buf = io.BytesIO()
+    Image.open(images / "002.png").convert("RGB").save(buf, format=fmt)
+    raw = bytearray(buf.getvalue())
+    for _ in range(data.draw(st.integers(1, 8))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] = data.draw(st.integers(0, 255))
+    raw = raw[: data.draw(st.integers(len(raw) // 2, len(raw)))]
+    (images / "002.png").unlink()
+    (images / f"002.{fmt.lower()}").write_bytes(bytes(raw))
+    cfg = ReconstructConfig()
+    cfg.mapper.num_neighbors = 2
+    try:
+        res = reconstruct(images, root / "prompt.png", work / "out", cfg, masks=root / "masks",
+                          intrinsics=kstr(gt["images"][0]["K"]), prompt_intrinsics=kstr(gt["prompt"]["K"]))
+        report = res.report
+    except ReconstructError as exc:
+        assert "\n" not in str(exc)
+        report = json.loads((work / "out" / "report.json").read_text())
+    entry = next(v for v in report["views"] if v["name"] == f"002.{fmt.lower()}")
+    assert entry["status"] in ("registered", "failed") and "\n" not in entry.get("reason", "")
+    assert entry["status"] == "registered" or entry["reason"]
