@@ -205,13 +205,13 @@ def _registered(out: Path) -> tuple[int, bool]:
     return int(r["totals"]["registered"]), bool(r["finished"])
 
 
-def _kill_when(proc: subprocess.Popen, cond, timeout: float = 300) -> bool:
-    """SIGKILL ``proc`` as soon as ``cond()`` holds (polled every 10 ms); False when it ended first."""
+def _kill_when(proc: subprocess.Popen, cond, timeout: float = 300, sig=signal.SIGKILL) -> bool:
+    """Send ``sig`` to ``proc`` as soon as ``cond()`` holds (polled every 10 ms); False when it ended first."""
     t0 = time.time()
     while time.time() - t0 < timeout:
         if cond():
-            proc.send_signal(signal.SIGKILL)
-            proc.wait()
+            proc.send_signal(sig)
+            proc.wait(timeout=120)
             return True
         if proc.poll() is not None:
             return False
@@ -222,8 +222,8 @@ def _kill_when(proc: subprocess.Popen, cond, timeout: float = 300) -> bool:
 
 @pytest.mark.slow
 def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
-    """kill -9 during matching, resume, kill -9 after 3 registered views, resume: same views and poses as a
-    run that was never interrupted; nothing computed before a kill is computed again."""
+    """SIGTERM during matching, resume, kill -9 after 3 registered views, resume: same views and poses as a
+    run that was never interrupted; nothing computed before an interruption is computed again."""
     from popesfm.eval.reconstruction import evaluate_poses, poses_of
     from popesfm.sfm.state import load_output
     from popesfm.synthetic import SceneConfig, generate_scene, load_gt
@@ -246,9 +246,12 @@ def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
     popen = lambda *extra: subprocess.Popen([sys.executable, "-m", "popesfm", *args(out, *extra)], cwd=tmp_path,  # noqa
                                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     matches = out / "cache" / "matches"
-    # 1. killed in the middle of matching
+    # 1. SIGTERM in the middle of matching: handled as Ctrl-C
     p = popen()
-    assert _kill_when(p, lambda: len(list(matches.glob("*__*.npz"))) >= 6), p.stderr.read()[-2000:]
+    assert _kill_when(p, lambda: len(list(matches.glob("*__*.npz"))) >= 6, sig=signal.SIGTERM)
+    err = p.stderr.read().decode()
+    assert p.returncode == 130 and "Traceback" not in err, err[-2000:]
+    assert err.strip().splitlines()[-1].startswith("popesfm: interrupted; the output folder is valid")
     done = {f: f.stat().st_mtime_ns for f in matches.glob("*.npz") if not f.name.endswith(".tmp.npz")}
     for f in done:  # every cached match is whole (written to a temp file, then renamed)
         with np.load(f) as d:
@@ -286,3 +289,33 @@ def test_viewer_listens_on_localhost_only_by_default():
         mine = [c for c in psutil.Process().net_connections(kind="inet")
                 if c.status == psutil.CONN_LISTEN and c.laddr.port == port]
     assert mine and all(c.laddr.ip == "127.0.0.1" for c in mine), mine
+
+
+# ------------------------------------------------------------------------------------------ memory
+def test_match_store_keeps_matches_on_disk(tmp_path):
+    from popesfm.sfm.matching import MatchStore, match_views
+    from popesfm.sfm.views import View
+    from popesfm.types import Matches
+
+    class FakeMatcher:
+        def match(self, a, b, ma=None, mb=None):
+            n = 50
+            k = np.random.default_rng(0).uniform(1, 60, (n, 2))
+            return Matches(k, k + 1, np.full(n, 0.5))
+
+    from PIL import Image
+
+    views = []
+    for i in range(3):
+        p = tmp_path / f"{i}.png"
+        Image.fromarray(_textured(64, 64, i)).save(p)
+        views.append(View(name=p.name, path=p, width=64, height=64, K=np.eye(3)))
+    store = MatchStore(tmp_path / "cache", [v.name for v in views])
+    for i, j in ((0, 1), (1, 2)):
+        store[(i, j)] = match_views(FakeMatcher(), views[i], views[j], 64, 1.0, False, cache_dir=tmp_path / "cache")
+    store[(0, 2)] = Matches(np.zeros((3, 2)), np.ones((3, 2)), np.ones(3))  # no cache file: kept in memory
+    assert list(store) == [(0, 1), (1, 2), (0, 2)] and len(store) == 3
+    assert set(store._mem) == {(0, 2)}  # the others only as file names
+    m = store[(1, 2)]
+    assert len(m) == 50 and np.allclose(m.kpts1 - m.kpts0, 1)
+    assert len(store[(0, 2)]) == 3 and (2, 0) not in store

@@ -568,7 +568,9 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
     # pairs an earlier (interrupted) run's retry pass added: appended, as then, so keypoint ids match
     seen = set(pairs)
     pairs += [p for p in _saved_retry_pairs(run, active) if p not in seen]
-    out: dict[tuple[int, int], Any] = {}
+    from .matching import MatchStore
+
+    out = MatchStore(run.layout.cache, [v.name for v in run.all])  # on disk: only the keys in memory
     matcher = None
     for n, (i, j) in enumerate(pairs):
         a, b = run.all[i], run.all[j]

@@ -7,6 +7,7 @@ masks) and mapped back to full-image pixel coordinates (COLMAP convention).
 """
 from __future__ import annotations
 
+from collections.abc import MutableMapping
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +84,58 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
         np.savez(tmp, kpts0=m.kpts0, kpts1=m.kpts1, confidence=m.confidence)
         tmp.replace(path)
     return m
+
+
+class MatchStore(MutableMapping):
+    """``{(i, j): Matches}`` of the matched pairs, kept on disk: only the keys live in memory.
+
+    ``names[i]`` is the name of view ``i``; a pair's matches are the cache file that :func:`match_views`
+    writes (``cache_dir/matches/A__B.npz``) and are read back on each access, so memory does not grow with
+    the number of pairs. A pair without its file (no cache, or the file went missing) is kept in memory.
+    Iteration follows insertion order, like a dict (keypoint ids depend on it).
+    """
+
+    def __init__(self, cache_dir: Path, names: list[str]):
+        self.dir = Path(cache_dir) / "matches"
+        self.names = list(names)
+        self._keys: dict[tuple[int, int], None] = {}
+        self._mem: dict[tuple[int, int], Matches] = {}
+
+    def _file(self, key: tuple[int, int]) -> Path:
+        i, j = key
+        return self.dir / f"{self.names[i]}__{self.names[j]}.npz"
+
+    def __setitem__(self, key: tuple[int, int], m: Matches) -> None:
+        key = (int(key[0]), int(key[1]))
+        self._keys[key] = None
+        self._mem.pop(key, None)
+        f = self._file(key)
+        if not f.is_file() or len(m) != _stored_len(f):
+            self._mem[key] = m
+
+    def __getitem__(self, key: tuple[int, int]) -> Matches:
+        key = (int(key[0]), int(key[1]))
+        if key not in self._keys:
+            raise KeyError(key)
+        if key in self._mem:
+            return self._mem[key]
+        with np.load(self._file(key)) as d:
+            return Matches(d["kpts0"], d["kpts1"], d["confidence"])
+
+    def __delitem__(self, key: tuple[int, int]) -> None:
+        del self._keys[(int(key[0]), int(key[1]))]
+        self._mem.pop((int(key[0]), int(key[1])), None)
+
+    def __iter__(self):
+        return iter(list(self._keys))
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+
+def _stored_len(f: Path) -> int:
+    try:
+        with np.load(f) as d:
+            return int(d["confidence"].shape[0])
+    except Exception:  # unreadable: keep the matches in memory instead
+        return -1
