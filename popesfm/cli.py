@@ -234,6 +234,11 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         live.wait_forever()
     if result.num_registered == 0:
         sys.exit(EXIT_FAILURE)
+    if not result.report.get("totals", {}).get("points"):  # cameras without a single 3-D point: degenerate
+        click.echo("popesfm: error: no 3-D point survived filtering, so the registered poses are not supported "
+                   "by any structure; the views probably show too little parallax (details in "
+                   f"{Path(out) / 'report.json'})", err=True)
+        sys.exit(EXIT_FAILURE)
 
 
 def _disk_full(exc: BaseException, out=None) -> bool:

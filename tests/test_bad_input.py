@@ -338,12 +338,14 @@ def _rotation_only_scene(root: Path, n: int = 4):
     return K, Kp
 
 
-def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path):
+@pytest.mark.parametrize("n", [4, pytest.param(3, marks=pytest.mark.slow)])
+def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path, n):
     """Every camera at one place: nothing can be triangulated; the run says so in one line (exit 1), with
-    every view's reason in report.json."""
+    every view's reason in report.json (with 3 views a homography bootstrap is accepted today, and then no
+    3-D point survives: the same exit 1, another line)."""
     from _messy import kstr
 
-    K, Kp = _rotation_only_scene(tmp_path)
+    K, Kp = _rotation_only_scene(tmp_path, n)
     rc, out, err = _run(["reconstruct", str(tmp_path / "images"), "--prompt", str(tmp_path / "prompt.png"),
                          "--out", str(tmp_path / "out"), "--masks", str(tmp_path / "masks"), "--quiet",
                          "--intrinsics", kstr(K), "--prompt-intrinsics", kstr(Kp),
@@ -351,9 +353,11 @@ def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path):
     assert "Traceback" not in err + out
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert rc == 1 and len(lines) == 1 and lines[0].startswith("popesfm: error:"), (rc, err)
-    assert "parallax" in lines[0] or "rotation" in lines[0], lines[0]
+    assert "parallax" in lines[0], lines[0]
     report = json.loads((tmp_path / "out" / "report.json").read_text())
-    assert report["finished"] and all(v["status"] == "failed" and v["reason"] for v in report["views"])
+    assert report["finished"]
+    if "no 3-D point survived" not in lines[0]:
+        assert all(v["status"] == "failed" and v["reason"] for v in report["views"])
 
 
 _TINY: dict = {}
