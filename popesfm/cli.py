@@ -98,6 +98,17 @@ def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay
     raise KeyboardInterrupt
 
 
+def _handle_sigterm() -> None:
+    """SIGTERM as Ctrl-C. Call again after importing pycolmap: its glog installs a failure handler for SIGTERM
+    at import (a stack dump, then death by the signal) over Python's."""
+    import signal
+
+    try:
+        signal.signal(signal.SIGTERM, _sigterm)
+    except ValueError:  # not the main thread (e.g. the CLI called from a test's worker thread)
+        pass
+
+
 def _setup_logging() -> None:
     """popesfm's warnings (e.g. a retry after CUDA ran out of memory) as ``popesfm: warning: ...`` lines."""
     import logging
@@ -117,13 +128,12 @@ def _setup_logging() -> None:
 
 def run() -> None:  # pragma: no cover - console entry used by `python -m popesfm`
     import os
-    import signal
 
     # OpenMP's default busy-wait makes small networks 10-30x slower on a busy CPU (measured); set before torch loads.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ.setdefault("GLOG_minloglevel", "1")  # COLMAP's info lines would drown the progress display
 
-    signal.signal(signal.SIGTERM, _sigterm)
+    _handle_sigterm()
     _setup_logging()
     try:
         rv = main(standalone_mode=False)
@@ -174,10 +184,13 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     Writes OUT/sparse/0 (pycolmap model, prompt camera = world frame), OUT/report.json (per-view status
     and reasons), OUT/masks/, OUT/points.ply. Interrupted runs continue with --resume.
     """
+    import pycolmap  # noqa: F401 - imported here so that SIGTERM can be taken back from its glog (below)
+
     from .models.weights import MissingWeightsError
     from .progress import CompositeObserver, ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
 
+    _handle_sigterm()
     if resume and overwrite:
         raise UserError("--resume and --overwrite exclude each other")
     cfg = ReconstructConfig()
@@ -294,9 +307,13 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     import json
 
     from .eval.reconstruction import evaluate_poses, poses_of
+    import pycolmap  # noqa: F401 - see reconstruct_cmd: SIGTERM back from glog
+
     from .progress import CompositeObserver, ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
     from .synthetic import SceneConfig, generate_scene, load_gt
+
+    _handle_sigterm()
 
     root = Path(out)
     scene = root / "scene"

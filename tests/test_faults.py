@@ -319,3 +319,28 @@ def test_match_store_keeps_matches_on_disk(tmp_path):
     m = store[(1, 2)]
     assert len(m) == 50 and np.allclose(m.kpts1 - m.kpts0, 1)
     assert len(store[(0, 2)]) == 3 and (2, 0) not in store
+
+
+def test_sigterm_mid_run_is_an_interrupt(tmp_path):
+    """SIGTERM once the run has started (pycolmap, whose glog claims SIGTERM at import, is loaded by then):
+    exit 130, one line, a valid folder."""
+    from PIL import Image
+
+    images, masks = tmp_path / "images", tmp_path / "masks"
+    images.mkdir()
+    masks.mkdir()
+    for i in range(3):
+        Image.fromarray(_textured(240, 320, i)).save(images / f"{i:03d}.png")
+        Image.fromarray(np.full((240, 320), 255, np.uint8)).save(masks / f"{i:03d}.png")
+    Image.fromarray(_textured(120, 120, 9)).save(tmp_path / "prompt.png")
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "popesfm", "reconstruct", str(images), "--prompt",
+                          str(tmp_path / "prompt.png"), "--out", str(out), "--masks", str(masks), "--quiet"],
+                         cwd=tmp_path, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    assert _kill_when(p, lambda: (out / "report.json").is_file(), timeout=120, sig=signal.SIGTERM)
+    err = p.stderr.read().decode()
+    assert p.returncode == 130, (p.returncode, err[-2000:])
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines == ["popesfm: interrupted; the output folder is valid, continue with --resume"], err
+    assert json.loads((out / "report.json").read_text())["finished"] is False
