@@ -100,6 +100,7 @@ def measure(scene: Path, out: Path, K, Kp, extra: list[str], budget: float) -> d
             "stage_reached": rep.get("stage", ""), "registered": rep.get("totals", {}).get("registered"),
             "pairs": rep.get("pairs"), "points": rep.get("totals", {}).get("points"),
             "peak_rss_mb_by_stage": {k: round(v / 2**20, 1) for k, v in by_stage.items()},
+            "rss_mb_samples": [(t, round(r / 2**20, 1), st) for t, r, st in samples[:: max(1, len(samples) // 400)]],
             "stage_seconds": rep.get("totals", {}).get("stage_seconds", {})}
 
 
@@ -127,7 +128,7 @@ def main() -> None:
         r.update({"views": n, "pixel_data_mb": round(n * size[0] * size[1] * 3 / 2**20, 1),
                   "image_files_mb": round(sum(p.stat().st_size for p in (sc / "images").iterdir()) / 2**20, 1)})
         rows.append(r)
-        print(json.dumps(r), flush=True)
+        print(json.dumps({k: v for k, v in r.items() if k != "rss_mb_samples"}), flush=True)
     info = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
                        f"{round(os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / 2**30)} GiB",
             "date": time.strftime("%Y-%m-%d"), "size": a.size, "render": a.render, "overrides": a.overrides,
