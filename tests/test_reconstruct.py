@@ -252,7 +252,8 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
 
     rec = full_run.reconstruction
     run = SimpleNamespace(rec=rec, cfg=SimpleNamespace(mapper=MapperConfig()))
-    thr = MapperConfig().min_silhouette_agreement
+    thr = MapperConfig().retry_min_silhouette_agreement  # the strict threshold
+    assert MapperConfig().min_silhouette_agreement <= thr
     checked = 0
     for img in rec.images.values():
         if not img.has_pose or img.name == full_run.report["prompt"]["name"]:

@@ -83,9 +83,12 @@ class MapperConfig:
     # repeated while views get added, at most retry_rounds times (0 = off).
     retry_rounds: int = 3
     retry_neighbors: int = 8
-    # A PnP pose is registered only if at least this fraction of the model's points, seen from it, project
-    # into the convex hull of the view's object mask (dilated by 1 % of the diagonal); 0 = off.
-    min_silhouette_agreement: float = 0.975
+    # A PnP pose is kept only if at least this fraction of the model's points, seen from it, project into
+    # the convex hull of the view's object mask (dilated by 1 % of the diagonal), else the registration is
+    # undone (0 = off).  Loose in the main loop (occluded views score lower with right poses), strict in
+    # the retry pass, whose extra pairs are where mirror-symmetric wrong matches come in (docs/benchmarks.md).
+    min_silhouette_agreement: float = 0.5
+    retry_min_silhouette_agreement: float = 0.975
     camera_model: str = "SIMPLE_RADIAL"
     use_background: bool = False  # also match the static background (not object-centric)
     seed: int = 0
@@ -765,12 +768,17 @@ def _failure_reason(run: _Run, v: View) -> str:
     return f"PnP failed with {nvis} visible 3D points"
 
 
-def _incremental(run: _Run) -> None:
-    """Register views one by one (next-best first), triangulate, refine, checkpoint after each."""
+def _incremental(run: _Run, min_agreement: float | None = None) -> None:
+    """Register views one by one (next-best first), triangulate, refine, checkpoint after each.
+    ``min_agreement``: the silhouette veto's threshold (default ``mapper.min_silhouette_agreement``)."""
     mc = run.cfg.mapper
+    if min_agreement is None:
+        min_agreement = mc.min_silhouette_agreement
     opts = _mapper_options(run)
     tri = _tri_options()
     by_id = {v.image_id: v for v in run.all}
+    for v in run.all:  # a veto reason belongs to the last attempt
+        v.info.pop("vetoed", None)
     since_global = 0
     while True:
         t = time.time()
@@ -780,11 +788,12 @@ def _incremental(run: _Run) -> None:
         for iid in nxt:
             v = by_id[iid]
             run.stage("register", v.name)
-            veto = _pose_veto(run, v)
-            if veto:  # PnP would accept a pose that contradicts the view's object mask: do not register
-                v.info["vetoed"] = veto
-                continue
             if run.mapper.register_next_image(opts, iid):
+                veto = _pose_veto(run, v, min_agreement)
+                if veto:  # a pose that contradicts the view's object mask: undone, as COLMAP's frame filter does
+                    run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
+                    v.info["vetoed"] = veto
+                    continue
                 registered_id = iid
                 break
         run.timed("register", t)
@@ -794,8 +803,8 @@ def _incremental(run: _Run) -> None:
         v.status, v.reason = "registered", ""
         v.info.pop("vetoed", None)
         img = run.rec.image(registered_id)
-        v.info["silhouette_agreement"] = round(_silhouette_agreement(run, v, img.cam_from_world().matrix(),
-                                                                     run.rec.camera(img.camera_id)), 4)
+        agree = _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
+        v.info["silhouette_agreement"] = round(agree, 4)
         v.info["registration_order"] = int(run.rec.num_reg_images())
         t = time.time()
         run.stage("triangulate", v.name)
@@ -850,63 +859,20 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
 
 
-def _pnp(run: _Run, v: View):
-    """The absolute pose PnP gives ``v`` now (as the mapper's registration: same thresholds):
-    (result dict or None, number of 2D-3D correspondences)."""
-    import copy
-
-    import pycolmap
-
-    mc = run.cfg.mapper
-    pts2, pts3 = [], []
-    img = run.rec.image(v.image_id)
-    graph = run.cache.correspondence_graph
-    for idx, p2 in enumerate(img.points2D):
-        for c in graph.extract_correspondences(v.image_id, idx):
-            other = run.rec.image(c.image_id)
-            if not other.has_pose:
-                continue
-            q = other.points2D[c.point2D_idx]
-            if q.has_point3D():
-                pts2.append(p2.xy)
-                pts3.append(run.rec.point3D(q.point3D_id).xyz)
-                break
-    if len(pts2) < 4:
-        return None, len(pts2)
-    eo = pycolmap.AbsolutePoseEstimationOptions()
-    eo.ransac.max_error = mc.abs_pose_max_error
-    eo.ransac.random_seed = mc.seed
-    ro = pycolmap.AbsolutePoseRefinementOptions()
-    refine = v.intrinsics_source != "given"
-    ro.refine_focal_length = refine
-    ro.refine_extra_params = refine
-    cam = copy.copy(run.rec.camera(img.camera_id))  # refinement may change it: not the model's
-    res = pycolmap.estimate_and_refine_absolute_pose(np.array(pts2), np.array(pts3), cam, eo, ro)
-    if res is not None:
-        res["camera"] = cam
-    return res, len(pts2)
-
-
-def _pose_veto(run: _Run, v: View) -> str:
-    """Why the pose PnP would give ``v`` must not be registered (its mask contradicts it), or ""."""
-    mc = run.cfg.mapper
-    if mc.min_silhouette_agreement <= 0:
+def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:
+    """Why the pose the mapper just registered ``v`` at must be undone (it contradicts v's object mask), or ""."""
+    if min_agreement <= 0:
         return ""
+    img = run.rec.image(v.image_id)
     try:
-        res, n = _pnp(run, v)
-    except Exception as exc:  # the check must never break the run; the mapper's own PnP decides
+        agree = _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
+    except Exception as exc:  # the check must never break the run
         log.debug("pose veto: %s", exc)
         return ""
-    if res is None:
-        return ""
-    n_in = int(np.sum(res["inlier_mask"]))
-    if n_in < mc.abs_pose_min_inliers or n_in < mc.abs_pose_min_inlier_ratio * n:
-        return ""  # the mapper rejects it anyway (and reports its own reason)
-    agree = _silhouette_agreement(run, v, res["cam_from_world"].matrix(), res["camera"])
-    if np.isfinite(agree) and agree < mc.min_silhouette_agreement:
-        return (f"PnP pose ({n_in} inliers) rejected: only {100 * agree:.1f}% of the model's points project "
-                f"onto the object's silhouette (< {100 * mc.min_silhouette_agreement:.1f}%; a repeated or "
-                f"symmetric structure matched to the wrong side?)")
+    if np.isfinite(agree) and agree < min_agreement:
+        return (f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
+                f"project onto the object's silhouette (< {100 * min_agreement:.1f}%; a repeated "
+                f"or symmetric structure matched to the wrong side?)")
     return ""
 
 
@@ -1070,7 +1036,7 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
         run.timed("verify", t)
         run.report["pairs"] = len(pair_matches)
         before = {v.name for v in run.views if v.status == "registered"}
-        _incremental(run)
+        _incremental(run, mc.retry_min_silhouette_agreement)
         added = [v.name for v in run.views if v.status == "registered" and v.name not in before]
         log_.append({"round": len(log_) + 1, "failed": [run.all[i].name for i in failed], "pairs": len(new),
                      "registered": added, "seconds": round(time.time() - t, 2)})

@@ -1,0 +1,130 @@
+"""Scaling of the incremental reconstruction with the number of views (synthetic scenes, 640x480).
+
+For each N (default 10, 20, 40, 80) a synthetic object-centric scene (``popesfm.synthetic``, seed 0, cameras
+evenly around the object) is reconstructed with the default models and the true intrinsics, and the report's
+timings are split into
+
+* per added view: (PnP registration + triangulation + local bundle adjustment) / registered views: the
+  mapper's per-view work, which must stay flat in N;
+* global BA: every ``global_ba_every`` views and at the end (grows with the model, by design);
+* matching per view (the pair graph is linear in N: prompt + k neighbours + sequential neighbours);
+* detection per view (only with ``--detector``);
+
+plus wall time, the process's CPU seconds (all threads; on a shared machine CPU / cores is closer to what
+an idle machine's wall time would be than the wall time), the load average, registered views and the accuracy against the ground truth (RRA@5, median rotation error
+after alignment) beside the trivial baseline (every camera with the same rotation).  ``--masks`` (default)
+gives the GT object masks (the detector is out of the timing); ``--detector`` runs the product path (the
+default: the detector finds the object), as for the "40 views in <= 5 minutes" target.
+
+    python pipelines/bench_scaling.py --views 10,20,40,80 --out /tmp/scaling.md
+    python pipelines/bench_scaling.py --views 40 --detector --out /tmp/scaling40.md
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from datasets import kstr, prepare_synthetic  # noqa: E402
+
+from popesfm.eval.reconstruction import evaluate_poses, poses_of  # noqa: E402
+
+
+def split_seconds(report: dict) -> dict:
+    st = report["totals"].get("stage_seconds", {})
+    bas = report.get("bundle", [])
+    local = sum(b["seconds"] for b in bas if b["stage"].startswith("local"))
+    glob = sum(b["seconds"] for b in bas if b["stage"].startswith("global"))
+    reg = max(1, report["totals"]["registered"])
+    n = max(1, report["totals"]["views"])
+    per_view = (st.get("register", 0.0) + st.get("triangulate", 0.0) + local) / reg
+    return {"per_added_view": per_view, "register": st.get("register", 0.0), "triangulate": st.get("triangulate", 0.0),
+            "local_ba": local, "global_ba": glob, "n_global_ba": sum(1 for b in bas if b["stage"].startswith("global")),
+            "match": st.get("match", 0.0), "match_per_view": st.get("match", 0.0) / n,
+            "detect": st.get("detect", 0.0), "detect_per_view": st.get("detect", 0.0) / n,
+            "describe": st.get("describe", 0.0), "verify": st.get("verify", 0.0), "pairs": report.get("pairs", 0)}
+
+
+def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None) -> dict:
+    from popesfm.config import apply_overrides
+    from popesfm.sfm.mapper import ReconstructConfig, reconstruct
+
+    s = prepare_synthetic(work / f"scene{n}", views=n, seed=0)
+    cfg = ReconstructConfig()
+    apply_overrides(cfg, overrides)
+    out = work / f"out{n}{'_det' if detector else ''}"
+    cached = False
+    if seed is not None and (seed / "cache").is_dir():  # reuse an earlier run's detections / matches
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+        (out / "cache").mkdir(parents=True)
+        for sub in ("matches", "detections"):
+            if (seed / "cache" / sub).is_dir():
+                shutil.copytree(seed / "cache" / sub, out / "cache" / sub)
+        if (seed / "masks").is_dir():
+            shutil.copytree(seed / "masks", out / "masks")
+        cached = True
+    t, c = time.time(), os.times()
+    res = reconstruct(s.images, s.prompt, out, cfg, intrinsics=kstr(s.K), prompt_intrinsics=kstr(s.prompt_K),
+                      masks=None if detector else s.masks, overwrite=not cached, resume=cached)
+    wall = time.time() - t
+    c1 = os.times()
+    cpu = (c1.user - c.user) + (c1.system - c.system)  # this process's CPU seconds, all threads
+    ev = evaluate_poses(poses_of(res.reconstruction), s.gt)
+    R0 = np.eye(3)
+    base = evaluate_poses({k: (R0, -R0 @ (-(R.T @ tt))) for k, (R, tt) in s.gt.items()}, s.gt)
+    r = {"n": n, "detector": detector, "cached": cached, "wall": wall, "cpu": cpu, "load": os.getloadavg()[0],
+         "registered": res.num_registered, "RRA@5": ev["RRA@5"],
+         "rot_med": ev.get("rot_err_aligned_median", float("nan")), "identity_RRA@5": base["RRA@5"],
+         "retry": res.report.get("retry", [])}
+    r.update(split_seconds(res.report))
+    return r
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--views", default="10,20,40,80")
+    ap.add_argument("--detector", action="store_true", help="no GT masks: the detector finds the object")
+    ap.add_argument("--set", dest="overrides", action="append", default=[])
+    ap.add_argument("--seed-from", default=None, help="folder with outN[_det]/ of an earlier run: reuse its "
+                    "cached detections and matches (the mapping is redone; detect / match times are then cached)")
+    ap.add_argument("--work", default="/tmp/popesfm_bench_scaling")
+    ap.add_argument("--out", default="/tmp/popesfm_bench_scaling/results.md")
+    args = ap.parse_args(argv)
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    work = Path(args.work)
+    rows = ["| N | masks | registered | RRA@5 (identity) | rot. err. median deg | wall s (CPU s, load) | per added view s "
+            "(PnP + triangulation + local BA) | global BA s (count) | match s / view (pairs) | detect s / view |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
+    results = []
+    for n in [int(v) for v in args.views.split(",")]:
+        print(f"N = {n} ...", flush=True)
+        seed = None
+        if args.seed_from:
+            seed = Path(args.seed_from) / f"out{n}{'_det' if args.detector else ''}"
+        r = run(n, work, args.detector, args.overrides, seed)
+        results.append(r)
+        rows.append(f"| {n} | {'detector' if args.detector else 'GT'}{' (cached matches)' if r['cached'] else ''} | {r['registered']}/{n} | {r['RRA@5']:.3f} "
+                    f"({r['identity_RRA@5']:.3f}) | {r['rot_med']:.2f} | {r['wall']:.0f} ({r['cpu']:.0f}, {r['load']:.1f}) | "
+                    f"{r['per_added_view']:.2f} "
+                    f"({r['register']:.0f} + {r['triangulate']:.0f} + {r['local_ba']:.0f} s) | {r['global_ba']:.1f} "
+                    f"({r['n_global_ba']}) | {r['match_per_view']:.2f} ({r['pairs']}) | {r['detect_per_view']:.2f} |")
+        print(rows[-1], flush=True)
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text("\n".join(rows) + "\n")
+        Path(args.out).with_suffix(".json").write_text(json.dumps(results, indent=1, default=float))
+    print("\n".join(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
