@@ -83,7 +83,31 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, kpts0=m.kpts0, kpts1=m.kpts1, confidence=m.confidence)
         tmp.replace(path)
+    release_memory()
     return m
+
+
+def release_memory() -> None:
+    """Give freed heap memory back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    Each pair's images, crops and network activations are freed after matching, but glibc keeps the freed
+    pages of differently sized allocations, so without this the resident size creeps up with the number of
+    pairs (measured: +110 MB over 50 different pairs, flat with it; docs/benchmarks.md, "Memory and scale").
+    """
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+
+            _LIBC = ctypes.CDLL("libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
 
 
 class MatchStore(MutableMapping):

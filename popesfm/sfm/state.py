@@ -133,6 +133,9 @@ def write_model_atomic(rec, sparse_dir: Path) -> None:
     os.replace(tmp, sparse_dir)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+    from .matching import release_memory
+
+    release_memory()  # after each registered view: what bundle adjustment freed goes back to the OS
 
 
 def _binary_model_complete(folder: Path) -> bool:
