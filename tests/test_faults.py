@@ -319,6 +319,9 @@ def test_match_store_keeps_matches_on_disk(tmp_path):
     m = store[(1, 2)]
     assert len(m) == 50 and np.allclose(m.kpts1 - m.kpts0, 1)
     assert len(store[(0, 2)]) == 3 and (2, 0) not in store
+    shifted = Matches(m.kpts0 + 5.0, m.kpts1, m.confidence)  # changed after matching (same length)
+    store[(1, 2)] = shifted
+    assert np.allclose(store[(1, 2)].kpts0, m.kpts0 + 5.0) and set(store._mem) == {(0, 2), (1, 2)}
 
 
 def test_sigterm_mid_run_is_an_interrupt(tmp_path):

@@ -133,8 +133,7 @@ class MatchStore(MutableMapping):
         key = (int(key[0]), int(key[1]))
         self._keys[key] = None
         self._mem.pop(key, None)
-        f = self._file(key)
-        if not f.is_file() or len(m) != _stored_len(f):
+        if not _same_as_file(self._file(key), m):  # e.g. coordinates changed after matching: keep these
             self._mem[key] = m
 
     def __getitem__(self, key: tuple[int, int]) -> Matches:
@@ -157,9 +156,11 @@ class MatchStore(MutableMapping):
         return len(self._keys)
 
 
-def _stored_len(f: Path) -> int:
+def _same_as_file(f: Path, m: Matches) -> bool:
+    """The cache file ``f`` holds exactly ``m`` (so ``m`` can be dropped and read back from it)."""
     try:
         with np.load(f) as d:
-            return int(d["confidence"].shape[0])
-    except Exception:  # unreadable: keep the matches in memory instead
-        return -1
+            return (np.array_equal(d["kpts0"], m.kpts0) and np.array_equal(d["kpts1"], m.kpts1)
+                    and np.array_equal(d["confidence"], m.confidence))
+    except Exception:  # missing or unreadable: keep the matches in memory instead
+        return False
