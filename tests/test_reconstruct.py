@@ -269,3 +269,38 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
         assert _silhouette_agreement(run, v, off, cam) < thr - 0.1
         checked += 1
     assert checked >= 5
+
+
+def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():
+    """A crop of an off-centre object has its principal point outside the crop (and an upscaled crop a focal
+    of many widths): pycolmap calls that camera bogus and its triangulator skips the image. The prompt is
+    moved onto a centred canvas: a valid camera, the same rays for every keypoint."""
+    from types import SimpleNamespace
+
+    import pycolmap
+
+    from popesfm.sfm.mapper import _centre_prompt_camera
+    from popesfm.sfm.views import View
+    from popesfm.types import Matches
+
+    K = np.array([[2749.3, 0, -208.6], [0, 2754.9, 210.6], [0, 0, 1.0]])  # an LM-O prompt crop, 512 px
+    prompt = View(name="prompt.png", path=Path("prompt.png"), width=512, height=512, K=K.copy(), is_prompt=True)
+    before = pycolmap.Camera(model="PINHOLE", width=512, height=512, params=[2749.3, 2754.9, -208.6, 210.6])
+    assert before.has_bogus_params(0.1, 10.0, 1.0)
+    rng = np.random.default_rng(0)
+    k0 = rng.uniform(0, 512, (50, 2))
+    k1 = rng.uniform(0, 640, (50, 2))
+    pm = {(0, 3): Matches(k0.copy(), k1.copy(), np.ones(50)), (2, 3): Matches(k1.copy(), k1.copy(), np.ones(50))}
+    run = SimpleNamespace(prompt=prompt, report={})
+    _centre_prompt_camera(run, pm)
+    Kc = prompt.K
+    after = pycolmap.Camera(model="PINHOLE", width=prompt.width, height=prompt.height,
+                            params=[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]])
+    assert not after.has_bogus_params(0.1, 10.0, 1.0)
+    rays0 = (k0 - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]]
+    rays1 = (pm[(0, 3)].kpts0 - Kc[[0, 1], [2, 2]]) / Kc[[0, 1], [0, 1]]
+    assert np.allclose(rays0, rays1)
+    kc = pm[(0, 3)].kpts0
+    assert kc.min() >= 0 and kc[:, 0].max() <= prompt.width and kc[:, 1].max() <= prompt.height
+    assert np.array_equal(pm[(0, 3)].kpts1, k1) and np.array_equal(pm[(2, 3)].kpts0, k1)  # other views untouched
+    assert run.report["prompt_canvas"]["size"] == [prompt.width, prompt.height]

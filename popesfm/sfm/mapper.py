@@ -693,7 +693,8 @@ def _register_initial(run: _Run, pair_stats) -> bool:
             r0, r1 = xyz - c0, xyz - c1
             cosang = np.sum(r0 * r1, 1) / np.maximum(np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1), 1e-12)
             angle = float(np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1)))))
-        entry.update({"points": int(npts), "median_tri_angle": round(angle, 2)})
+        rot = float(np.degrees(np.arccos(np.clip((np.trace(np.asarray(tv.R, float)) - 1) / 2, -1, 1))))
+        entry.update({"points": int(npts), "median_tri_angle": round(angle, 2), "rotation": round(rot, 2)})
         tried.append(entry)
         score = npts * min(angle, 10.0)  # many points, seen under a useful angle
         if npts < mc.init_min_points or angle < mc.init_min_tri_angle:
@@ -871,8 +872,8 @@ def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:
         return ""
     if np.isfinite(agree) and agree < min_agreement:
         return (f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
-                f"project onto the object's silhouette (< {100 * min_agreement:.1f}%; a repeated "
-                f"or symmetric structure matched to the wrong side?)")
+                f"project onto the object's silhouette (< {100 * min_agreement:.1f}%: a repeated "
+                f"or symmetric structure matched to the wrong side, or a mask that misses part of the object)")
     return ""
 
 
@@ -1119,6 +1120,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     pair_matches = _match(run)
     from .database import make_camera
 
+    _centre_prompt_camera(run, pair_matches)
     t = time.time()
     run.stage("verify pairs")
     cameras = {}
@@ -1177,6 +1179,38 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
             log.warning("viewer: %s", exc)
     reg = sum(1 for v in run.views if v.status == "registered")
     return ReconstructResult(layout.root, run.rec, run.report, reg, len(run.views))
+
+
+def _centre_prompt_camera(run: _Run, pair_matches: dict) -> None:
+    """Give the prompt a camera COLMAP accepts.  A crop's principal point lies outside the crop when the
+    object is off the photo's centre (``cx_crop = (cx - x0) * scale < 0``), and an upscaled crop of a small
+    object has a focal length of many crop widths; pycolmap calls such a camera bogus and its triangulator
+    skips the image (measured on LM-O: every bootstrap with the prompt ended with 0 points).  Same rays,
+    valid camera: the prompt's keypoints are placed on a larger virtual canvas whose centre is the principal
+    point (keypoints shifted by the canvas offset, K and size changed to match).  The prompt keeps the
+    identity pose; only its camera in the model describes the canvas (``report.json`` -> ``prompt``)."""
+    import pycolmap
+
+    p = run.prompt
+    K = np.asarray(p.K, float)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    cam = pycolmap.Camera(model="PINHOLE", width=int(p.width), height=int(p.height), params=[fx, fy, cx, cy])
+    if not cam.has_bogus_params(0.1, 10.0, 1.0):
+        return
+    w2 = int(np.ceil(max(2 * max(cx, p.width - cx), fx / 8.0, p.width)))
+    h2 = int(np.ceil(max(2 * max(cy, p.height - cy), fy / 8.0, p.height)))
+    off = np.array([w2 / 2.0 - cx, h2 / 2.0 - cy])
+    from ..types import Matches
+
+    for key, m in list(pair_matches.items()):
+        if key[0] == 0:  # the prompt is run.all[0]: pairs (0, j) carry its keypoints as kpts0
+            pair_matches[key] = Matches(np.asarray(m.kpts0, float) + off, m.kpts1, m.confidence)
+    Kc = K.copy()
+    Kc[0, 2], Kc[1, 2] = w2 / 2.0, h2 / 2.0
+    run.report["prompt_canvas"] = {"size": [w2, h2], "offset": [round(float(off[0]), 3), round(float(off[1]), 3)],
+                                   "reason": "the crop's principal point / focal length make a camera COLMAP "
+                                             "rejects; keypoints moved onto a centred canvas (same rays)"}
+    p.K, p.width, p.height = Kc, w2, h2
 
 
 def _finalise_failures(run: _Run) -> None:
