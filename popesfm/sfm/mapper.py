@@ -732,7 +732,10 @@ def _failure_reason(run: _Run, v: View) -> str:
         nvis = int(obs.num_visible_points3D(v.image_id))
     except Exception:
         nvis = -1
-    ncorr = int(run.cache.correspondence_graph.num_correspondences_for_image(v.image_id))
+    try:
+        ncorr = int(run.cache.correspondence_graph.num_correspondences_for_image(v.image_id))
+    except IndexError:  # an image without any verified pair is not in the graph at all
+        ncorr = 0
     if ncorr == 0:
         return "no verified matches with the prompt or its neighbours"
     if 0 <= nvis < mc.abs_pose_min_inliers:
