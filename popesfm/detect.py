@@ -89,7 +89,7 @@ class DetectConfig:
     crop_enlarge: float = 1.3  # proposal box enlargement before cropping (paper: 30 %)
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
-    top_k: int = 5  # proposals re-ranked by matching (paper: 3; 5 measured better with the offline descriptor)
+    top_k: int = 3  # proposals re-ranked by matching (paper: 3; the pose task uses 5, see PoseConfig)
     criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "inliers" | "auto" = CRITERION[matcher]
     verify_error_px: float = 2.0  # fundamental-matrix inlier threshold of the "inliers" criterion (crop pixels)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]

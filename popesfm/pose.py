@@ -53,38 +53,73 @@ class PoseConfig:
     """Everything :func:`estimate_pose` uses (``--set models.matcher=sift``, ``--set twoview.min_inliers=30``, ...)."""
 
     models: ModelConfig = field(default_factory=_default_models)
-    detect: DetectConfig = field(default_factory=DetectConfig)
+    # top-5 re-rank for the pose task: on LM-O (pipelines/lmo_detector.py) the inlier criterion picks the
+    # right crop in 0.65 of the pairs with 5 vs 0.56 with the paper's 3; the reconstruction keeps 3 (its
+    # `xfeat` fraction criterion is noise-level on views far from the prompt, where more candidates only
+    # add wrong winners: 2/10 views registered with 5 vs 9/10 with 3 on the test scene)
+    detect: DetectConfig = field(default_factory=lambda: DetectConfig(top_k=5))
     twoview: TwoViewConfig = field(default_factory=lambda: TwoViewConfig(**POSE_TWOVIEW))
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
 
 
-@dataclass
 class Models:
-    """The three networks of the pose task, loaded once and shared by every call."""
+    """The three networks of the pose task, loaded once and shared by every call.
 
-    segmenter: Any
-    descriptor: Any
-    matcher: Any
-    config: ModelConfig
-
-
-def load_models(config: PoseConfig | ModelConfig | None = None) -> Models:
-    """Build (lazily loading) the segmenter, descriptor and matcher named in ``config``.
-
-    Raises :class:`popesfm.models.weights.MissingWeightsError` (one-line message) when a weight is missing.
+    Each is built on first use (``models.segmenter`` etc.), so a run that never segments (a reconstruction
+    with ``--masks``) never loads the segmenter; ``load_models(..., eager=True)`` builds all three at once
+    (a missing weight then fails before any work).  Objects given to the constructor are used as they are.
     """
-    from .models.describe import build_descriptor
-    from .models.match import build_matcher
-    from .models.segment import build_segmenter
 
+    def __init__(self, segmenter: Any = None, descriptor: Any = None, matcher: Any = None,
+                 config: ModelConfig | None = None):
+        self.config = config if config is not None else _default_models()
+        self._segmenter, self._descriptor, self._matcher = segmenter, descriptor, matcher
+
+    @property
+    def segmenter(self) -> Any:
+        if self._segmenter is None:
+            from .models.segment import build_segmenter
+
+            self._segmenter = build_segmenter(self.config.segmenter, self.config)
+        return self._segmenter
+
+    @property
+    def descriptor(self) -> Any:
+        if self._descriptor is None:
+            from .models.describe import build_descriptor
+
+            # only the SAM-pooling descriptor needs the segmenter (it shares its image embedding)
+            seg = self.segmenter if "sam" in str(self.config.descriptor) else None
+            self._descriptor = build_descriptor(self.config.descriptor, self.config, segmenter=seg)
+        return self._descriptor
+
+    @property
+    def matcher(self) -> Any:
+        if self._matcher is None:
+            from .models.match import build_matcher
+
+            self._matcher = build_matcher(self.config.matcher, self.config)
+        return self._matcher
+
+    def __repr__(self) -> str:
+        c = self.config
+        return f"Models(segmenter={c.segmenter!r}, descriptor={c.descriptor!r}, matcher={c.matcher!r})"
+
+
+def load_models(config: PoseConfig | ModelConfig | None = None, eager: bool = True) -> Models:
+    """The segmenter, descriptor and matcher named in ``config``.
+
+    ``eager`` (default) builds all three now; ``eager=False`` builds each on first use.  Raises
+    :class:`popesfm.models.weights.MissingWeightsError` (one-line message) when a weight is missing.
+    """
     if isinstance(config, PoseConfig):
         mc = config.models
     else:
         mc = config if config is not None else _default_models()
-    seg = build_segmenter(mc.segmenter, mc)
-    desc = build_descriptor(mc.descriptor, mc, segmenter=seg)
-    matcher = build_matcher(mc.matcher, mc)
-    return Models(segmenter=seg, descriptor=desc, matcher=matcher, config=mc)
+    models = Models(config=mc)
+    if eager:
+        models.segmenter, models.descriptor, models.matcher  # noqa: B018 - build them now
+    return models
 
 
 # ------------------------------------------------------------------------------------------ inputs

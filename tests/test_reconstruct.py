@@ -152,11 +152,18 @@ def test_default_models_with_detection(scene, tmp_path):
     root, gt = scene
     res = reconstruct(root / "images", root / "prompt.png", tmp_path / "out", ReconstructConfig(),
                       intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]))
-    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
-    assert ev["registered"] >= len(gt["images"]) - 1
+    # 999.png is 000.png turned by 180 degrees: it does show the object (upside down; only its GT *mask* is
+    # empty, for the masks test).  The detector may find it: then its pose must be 000's camera rolled by
+    # 180 degrees about the optical axis (the principal point is the image centre).
+    gtp = _gt_poses(gt)
+    flip = np.diag([-1.0, -1.0, 1.0])
+    R0, t0 = gtp["000.png"]
+    gtp["999.png"] = (flip @ R0, flip @ t0)
+    ev = evaluate_poses(poses_of(res.reconstruction), gtp)
     entry = next(v for v in res.report["views"] if v["name"] == "999.png")
-    assert entry["status"] == "failed" and entry["reason"]
-    assert ev["rot_err_aligned_median"] < 2.0
+    assert ev["registered"] - (entry["status"] == "registered") >= len(gt["images"]) - 1
+    assert entry["status"] == "registered" or entry["reason"]
+    assert ev["rot_err_aligned_median"] < 2.0 and ev["rot_err_aligned_max"] < 5.0
 
 
 def _scene_pixels(img: np.ndarray) -> int:

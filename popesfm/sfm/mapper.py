@@ -370,7 +370,10 @@ class _Run:
             if kind == "models":
                 from ..pose import load_models
 
-                self._models[kind] = load_models(self.cfg.models)
+                # the segmenter is built only when the detector runs (not with --masks)
+                m = load_models(self.cfg.models, eager=False)
+                m.matcher, m.descriptor  # noqa: B018 - a missing weight fails here, before any work
+                self._models[kind] = m
             elif kind == "detector":
                 from ..detect import Detector
 
