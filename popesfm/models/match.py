@@ -380,6 +380,8 @@ class _BaseMatcher:
     def _to_tensor(self, image: np.ndarray, gray: bool = False):
         import torch
 
+        if not image.flags.writeable:  # e.g. a cached, read-only array: torch wants a writable buffer
+            image = image.copy()
         t = torch.from_numpy(image).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         if gray:
             t = (0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3])
