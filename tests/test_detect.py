@@ -124,7 +124,7 @@ def test_bad_mode():
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="issue 4 open: 9 of 12 views retrieved on 2026-12-17 (view 2: a face of "
                    "the box wins; views 8, 9 see the object from the side the prompt does not show and the GT "
-                   "proposal ranks 6th by colour, outside the top-5); target >= 90 %")
+                   "proposal ranks 6th by colour, outside the re-ranked candidates; measured with top-5); target >= 90 %")
 def test_detector_all_views(scene, models):
     results, _ = _detect(models, scene, range(SCENE_VIEWS))
     ious = [_box_iou(det.box, e["box"]) if det.ok else 0.0 for e, det in results]
