@@ -207,16 +207,10 @@ def run_colmap(root: Path, info: dict, out: Path) -> tuple[dict[int, np.ndarray]
     for n in names:  # COLMAP reads mask_path/NAME.png (0 = ignore)
         shutil.copy(root / "masks" / (Path(n).stem + ".png"), mdir / (n + ".png"))
     ro.mask_path = str(mdir)
-    db = out / "database.db"
-    pycolmap.extract_features(db, root / "images", image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=ro, device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
+    from bench_reconstruct import colmap_sift_mapping
+
     try:
-        recs = pycolmap.incremental_mapping(db, root / "images", out / "sparse", opts)
+        recs = colmap_sift_mapping(out / "database.db", root / "images", names, ro, out / "sparse")
     except Exception as exc:  # noqa: BLE001
         return {}, {"error": str(exc), "seconds": time.time() - t}
     if not recs:

@@ -56,6 +56,22 @@ def run_popesfm(s: MultiViewSet, work: Path, matcher: str | None, overrides: lis
     return ev
 
 
+def colmap_sift_mapping(db: Path, images: Path, names: list[str], reader_options, sparse: Path) -> dict:
+    """pycolmap's own pipeline, the baseline of every reconstruction benchmark: SIFT extraction (one camera,
+    ``reader_options`` carry the true intrinsics and the mask folder), exhaustive matching, incremental
+    mapping with the intrinsics held fixed. Returns pycolmap's reconstructions (possibly empty)."""
+    import pycolmap
+
+    pycolmap.extract_features(db, images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+                              reader_options=reader_options, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_principal_point = False
+    opts.ba_refine_extra_params = False
+    return pycolmap.incremental_mapping(db, images, sparse, opts)
+
+
 def run_colmap(s: MultiViewSet, work: Path, use_masks: bool = True) -> dict:
     import pycolmap
 
@@ -78,14 +94,7 @@ def run_colmap(s: MultiViewSet, work: Path, use_masks: bool = True) -> dict:
                 shutil.copy(m, mdir / (m.name + ".png"))
         ro.mask_path = str(mdir)
     names = sorted(p.name for p in s.images.iterdir())
-    pycolmap.extract_features(db, s.images, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=ro, device=pycolmap.Device.cpu)
-    pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.ba_refine_focal_length = False
-    opts.ba_refine_principal_point = False
-    opts.ba_refine_extra_params = False
-    recs = pycolmap.incremental_mapping(db, s.images, out / "sparse", opts)
+    recs = colmap_sift_mapping(db, s.images, names, ro, out / "sparse")
     sec = time.time() - t
     if not recs:
         return {"method": "colmap-sift", "registered": 0, "seconds": sec, "error": "no model"}
