@@ -99,8 +99,8 @@ def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay
 
 
 def _handle_sigterm() -> None:
-    """SIGTERM as Ctrl-C. Call again after importing pycolmap: its glog installs a failure handler for SIGTERM
-    at import (a stack dump, then death by the signal) over Python's."""
+    """SIGTERM as Ctrl-C. Call after importing pycolmap: its glog installs a failure handler for SIGTERM at
+    import (a stack dump, then death by the signal) over Python's."""
     import signal
 
     try:
@@ -132,6 +132,10 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
     # OpenMP's default busy-wait makes small networks 10-30x slower on a busy CPU (measured); set before torch loads.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     os.environ.setdefault("GLOG_minloglevel", "1")  # COLMAP's info lines would drown the progress display
+
+    # pycolmap's glog installs a SIGTERM failure handler when it is imported: import it once here, before
+    # taking SIGTERM back, so that every command (reconstruct, demo, pose-batch, ...) ends like Ctrl-C
+    import pycolmap  # noqa: F401
 
     _handle_sigterm()
     _setup_logging()
@@ -184,13 +188,10 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     Writes OUT/sparse/0 (pycolmap model, prompt camera = world frame), OUT/report.json (per-view status
     and reasons), OUT/masks/, OUT/points.ply. Interrupted runs continue with --resume.
     """
-    import pycolmap  # noqa: F401 - imported here so that SIGTERM can be taken back from its glog (below)
-
     from .models.weights import MissingWeightsError
     from .progress import CompositeObserver, ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
 
-    _handle_sigterm()
     if resume and overwrite:
         raise UserError("--resume and --overwrite exclude each other")
     cfg = ReconstructConfig()
@@ -307,13 +308,9 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     import json
 
     from .eval.reconstruction import evaluate_poses, poses_of
-    import pycolmap  # noqa: F401 - see reconstruct_cmd: SIGTERM back from glog
-
     from .progress import CompositeObserver, ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
     from .synthetic import SceneConfig, generate_scene, load_gt
-
-    _handle_sigterm()
 
     root = Path(out)
     scene = root / "scene"
