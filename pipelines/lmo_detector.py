@@ -72,6 +72,15 @@ def table(rows: list[dict], top_k: int, title: str) -> str:
     in_10 = np.mean([rk is not None and rk < 10 for rk in ranks])
     top1 = np.mean([rk == 0 for rk in ranks])
     win = np.mean([r["winner_right"] for r in rows])
+
+    def win_at(k: int) -> float:  # the winner had only the k best retrieved been re-ranked
+        right = []
+        for r in rows:
+            c = [x for x in r["criteria"] if x[0] < k]
+            right.append(bool(c) and max(c, key=lambda x: x[1])[2] > 0.5)
+        return float(np.mean(right))
+
+    fewer = [k for k in (1, 3) if k < top_k]
     fin = np.mean([r["final_right"] for r in rows])
     props = np.mean([r["proposals"] for r in rows])
     return "\n".join([
@@ -81,7 +90,8 @@ def table(rows: list[dict], top_k: int, title: str) -> str:
         "re-rank winner right | final box right (after refinement) |",
         "|---|---|---|---|---|---|",
         f"| {cov:.2f} | {top1:.2f} | {in_k:.2f} | {in_10:.2f} | {win:.2f} | {fin:.2f} |",
-        ""])
+        ""] + ([f"Had only the k best retrieved been re-ranked (same criteria): "
+                + ", ".join(f"k={k}: winner right {win_at(k):.2f}" for k in fewer), ""] if fewer else []))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     ap.add_argument("--out", default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--from-json", default=None, help="only rebuild the table from an earlier run's --json")
     args = ap.parse_args(argv)
     if not (Path(args.data) / "lmo").is_dir():
         print(f"error: no LM-O data under {args.data}", file=sys.stderr)
@@ -100,13 +111,16 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = PoseConfig()
     apply_overrides(cfg, args.overrides)
-    rows = run(Path(args.data), args.protocol, args.overrides, log=lambda s: print(s, flush=True))
+    if args.from_json:
+        rows = json.loads(Path(args.from_json).read_text())
+    else:
+        rows = run(Path(args.data), args.protocol, args.overrides, log=lambda s: print(s, flush=True))
     text = table(rows, cfg.detect.top_k, f"{args.protocol} protocol, overrides: {args.overrides or 'none'}")
     print(text)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(text)
-    if args.json:
+    if args.json and not args.from_json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return 0
 
