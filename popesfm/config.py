@@ -18,6 +18,9 @@ class ModelConfig:
     segmenter: str = "mobilesam"
     matcher: str = "lightglue-aliked"  # chosen by pipelines/bench_models.py (docs/benchmarks.md)
     descriptor: str = "color"
+    # matcher keypoint budget per image (None = the backend's default, see popesfm.models.match.BACKENDS);
+    # spent inside the object mask where one is given
+    max_keypoints: int | None = None
     device: str = "auto"  # auto = cuda if available, else cpu
     weights: dict[str, str] = field(default_factory=dict)  # explicit weight paths: {"mobilesam": "/p/x.pt"}
     allow_download: bool = False  # fetch missing weights from their public URL (needs network)

@@ -349,7 +349,10 @@ class Detector:
             name = getattr(mm, "name", None)
             mcfg = getattr(self.models, "config", None)
             try:
-                self._gm = build_matcher(name, mcfg, min_size=min(64, self.config.guide_prompt_size))
+                from .pose import _matcher_overrides
+
+                kw = _matcher_overrides(mcfg) if mcfg is not None else {}
+                self._gm = build_matcher(name, mcfg, min_size=min(64, self.config.guide_prompt_size), **kw)
             except (TypeError, ValueError):
                 self._gm = mm
         return self._gm

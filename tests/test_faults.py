@@ -158,7 +158,7 @@ def _userns_tmpfs_works() -> str | None:
 
 
 def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
-    """OUT/sparse on a real 256 KiB tmpfs (private mount namespace): the model outgrows it mid-run."""
+    """OUT/sparse on a real 512 KiB tmpfs (private mount namespace): the model outgrows it mid-run."""
     from _messy import reconstruct_args
 
     why = _userns_tmpfs_works()
@@ -172,7 +172,7 @@ def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
     (out / "cache" / "database.db").unlink()
     snap = tmp_path / "snapshot"
     cmd = [sys.executable, "-m", "popesfm", *reconstruct_args(messy_run["root"], messy_run["gt"], out, "--resume")]
-    script = ('mount -t tmpfs -o size=256k tmpfs "$1" || exit 99; shift; "$@"; rc=$?; '
+    script = ('mount -t tmpfs -o size=512k tmpfs "$1" || exit 99; shift; "$@"; rc=$?; '
               f'cp -a {out / "sparse"} {snap}; exit $rc')
     p = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", str(out / "sparse"), *cmd],
                        capture_output=True, text=True, timeout=300, cwd=tmp_path)

@@ -312,3 +312,52 @@ def test_models_cli_reports_missing_and_explicit(no_weights):
     by = {r["name"]: r for r in json.loads(res.output)["backends"] if r["kind"] == "matcher"}
     assert by["loftr"]["available"] and by["loftr"]["source"] == "POPESFM_WEIGHTS_DIR"
     assert by["xfeat"]["available"] and by["xfeat"]["source"] == "explicit path"
+
+
+def test_xfeat_spends_its_budget_inside_the_mask(pair, no_network):
+    """With a small budget, the masked extraction puts every keypoint on the mask (not the image's best
+    keypoints filtered afterwards) and returns as many as the budget allows there."""
+    import torch
+
+    img0 = np.ascontiguousarray(pair[0][:224])  # XFeat's input sides are multiples of 32
+    m = M.build_matcher("xfeat", CPU, **dict(SMALL, max_keypoints=64))
+    mask = np.zeros((224, 320), bool)
+    mask[112:, 160:] = True  # a quarter of the image
+    with torch.inference_mode():
+        _, _, full = m._extract(img0, None)
+        kn, desc, masked = m._extract(img0, mask)
+    assert len(full) == 64 and len(masked) == 64 and desc.shape == (64, 64)
+    # without a mask it is exactly the package's own detectAndCompute
+    with torch.inference_mode():
+        path = m.weight_paths["xfeat"]
+        xf = m._model("xfeat", lambda: M._load_xfeat(path, "cpu"), path)
+        ref = xf.detectAndCompute(m._to_tensor(img0), top_k=64, detection_threshold=m.detection_threshold)[0]
+    assert np.array_equal(ref["keypoints"].numpy() + 0.5, full)
+    ij = np.floor(masked).astype(int)
+    assert mask[ij[:, 1], ij[:, 0]].all()
+    # the old way (best 64 of the whole image, then the mask) keeps far fewer
+    ij = np.floor(full).astype(int)
+    assert mask[ij[:, 1], ij[:, 0]].sum() < 48
+
+
+def test_features_of_an_image_are_extracted_once(pair, no_network, monkeypatch):
+    img0, img1, _ = pair
+    m = M.build_matcher("xfeat", CPU, **SMALL)
+    first = m.match(img0, img1)
+    calls = []
+    real = m._extract
+    monkeypatch.setattr(m, "_extract", lambda image, mask: calls.append(1) or real(image, mask))
+    again = m.match(img0.copy(), img1.copy())  # same pixels, other arrays: both from the cache
+    assert calls == []
+    assert np.array_equal(first.kpts0, again.kpts0) and np.array_equal(first.kpts1, again.kpts1)
+    other = img1.copy()
+    other[0, 0, 0] ^= 1
+    m.match(img0, other)  # one changed pixel: a new image, extracted; the prompt side is reused
+    assert len(calls) == 1
+    mask = np.ones((240, 320), bool)
+    mask[:10] = False
+    m.match(img0, img1, mask, None)  # the same image under a mask is another entry
+    assert len(calls) == 2
+    m.feature_cache_size = 0
+    m.match(img0, img1)
+    assert len(calls) == 4

@@ -236,3 +236,26 @@ def test_sam_architecture_without_the_official_package(monkeypatch):
     monkeypatch.setattr(S, "_SAM_MODULES", ("no_such_module_xyz",))
     with pytest.raises(ImportError, match="segment-anything"):
         S.build_architecture("sam-vit_b")
+
+
+def test_small_encoder_canvas_matches_the_full_one(seg):
+    """MobileSAM on a 512 px canvas gives the 1024 px canvas's (the default's) embedding and masks."""
+    import torch
+
+    img, gt = synthetic_view()
+    full = seg
+    seg = S.build_segmenter("mobilesam", ModelConfig(device="cpu"),
+                            params=S.SegmenterParams(points_per_side=6, input_long_side=512, encoder_canvas=512))
+    assert full.params.encoder_canvas == 1024 and full._small_encoder() is None
+    a, b = full._embedding(img), seg._embedding(img)
+    hv, wv = seg._valid_cells(b)
+    assert tuple(b.features.shape[-2:]) == (32, 32) and tuple(a.features.shape[-2:]) == (64, 64)
+    cos = torch.nn.functional.cosine_similarity(a.features[0, :, :hv, :wv], b.features[0, :, :hv, :wv], dim=0)
+    assert float(cos.median()) > 0.9
+    pt = np.array([[0.55 * 320, 0.5 * 240]])
+    assert iou(full.segment(img, points=pt).mask, seg.segment(img, points=pt).mask) > 0.9
+    with pytest.raises(ValueError, match="multiple of 64"):
+        S._CanvasTinyViT(seg.model.image_encoder, 500, 480)
+    # without the decoder's crop to the image's cells the small canvas is not used
+    nocrop = S.SamSegmenter(seg.model, "mobilesam", params=S.SegmenterParams(crop_embedding=False))
+    assert nocrop._small_encoder() is None

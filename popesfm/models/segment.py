@@ -62,6 +62,14 @@ class SegmenterParams:
     crop_embedding: bool = True  # decode only over the embedding cells covering the image (not padding)
     input_long_side: int = 512  # the image's longest side is resized to this (<= 1024) inside the padded
     # 1024x1024 encoder input; below 1024 the decoder (whose cost grows with the covered cells) is cheaper
+    # Side of the square canvas the image encoder runs on.  SAM pads every image to 1024x1024; MobileSAM's
+    # TinyViT has only convolutions and windowed attention, so the same weights run on a smaller canvas that
+    # still holds the resized image (input_long_side): 512 makes the encoder 6x faster at the same LM-O
+    # proposal recall, but its slightly different masks gave a wrong model on one synthetic scene, so the
+    # default stays SAM's 1024 (docs/benchmarks.md, "Encoder canvas").  SAM's ViTs (global attention,
+    # absolute position embeddings) always use 1024.  Needs crop_embedding (the decoder sees only the
+    # image's cells).
+    encoder_canvas: int = 1024
     skip_covered: bool = False  # skip grid points already inside a kept mask (coarse points first)
     embedding_cache: int = 4  # image embeddings kept in memory (LRU)
 
@@ -90,9 +98,50 @@ class Segmenter(Protocol):
         """Input-image pixels per embedding cell: cell (i, j) covers x in [j*s, (j+1)*s), y in [i*s, (i+1)*s)."""
 
 
+class _CanvasTinyViT:
+    """TinyViT (MobileSAM's image encoder) with the same weights on a smaller square canvas.
+
+    Every spatial size inside TinyViT follows from its input side (a stride-4 stem, then stages at 1/8 and
+    1/16 with windowed attention, padded to whole windows), except two constants: each stage's stored
+    ``input_resolution`` (used to reshape token sequences) and the 64x64 reshape before the neck.  A copy
+    of the encoder with those scaled to ``side`` runs the same computation on an image padded to
+    ``side`` x ``side`` instead of 1024 x 1024; the embedding has ``side / 16`` cells per side and cell
+    (i, j) covers the same input pixels as in SAM's 64x64 one, so prompts, the decoder's crop of the image's
+    cells and the dense positional encoding are unchanged.  Only cells next to the padding differ slightly
+    (their windows and convolutions see zeros where SAM sees encoded padding).
+    """
+
+    def __init__(self, encoder: Any, side: int, long_side: int):
+        import copy
+
+        if side % 64 or side < long_side:
+            raise ValueError(f"segmenter encoder_canvas must be a multiple of 64 and >= input_long_side "
+                             f"({long_side}), got {side}")
+        full = int(getattr(encoder, "img_size", SAM_INPUT_SIZE))
+        enc = copy.deepcopy(encoder)
+        for m in enc.modules():
+            for attr in ("input_resolution", "patches_resolution"):
+                r = getattr(m, attr, None)
+                if isinstance(r, (tuple, list)) and len(r) == 2:
+                    setattr(m, attr, tuple(int(v) * side // full for v in r))
+        enc.img_size = side
+        self.encoder = enc.eval()
+        self.canvas = side
+        self.cells = side // SAM_EMBED_STRIDE
+
+    def __call__(self, x):
+        e = self.encoder
+        x = e.patch_embed(x)
+        for layer in e.layers:
+            x = layer(x)
+        b, _, c = x.shape
+        x = x.view(b, self.cells, self.cells, c).permute(0, 3, 1, 2)
+        return e.neck(x)
+
+
 @dataclass
 class _Embedding:
-    features: Any  # torch.Tensor (1, C, 64, 64) on the model's device
+    features: Any  # torch.Tensor (1, C, h, w) on the model's device: 64x64 (SAM) or encoder_canvas / 16
     orig_hw: tuple[int, int]
     input_hw: tuple[int, int]  # image size after resizing the longest side to 1024
     seconds: float
@@ -129,6 +178,7 @@ class SamSegmenter:
         self._long_side = int(min(SAM_INPUT_SIZE, max(64, self.params.input_long_side)))
         self._resize = resize_cls(self._long_side) if resize_cls is not None else None
         self._cache: OrderedDict[tuple, _Embedding] = OrderedDict()
+        self._small: _CanvasTinyViT | None = None  # the encoder on a smaller canvas (built on first use)
         self._lock = threading.Lock()
         self.last_timing: dict[str, float] = {}
 
@@ -158,10 +208,29 @@ class SamSegmenter:
             resized = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_LINEAR)
         assert resized.shape[:2] == (nh, nw), (resized.shape, nh, nw)
         x = torch.as_tensor(resized, device=self.device).permute(2, 0, 1).contiguous()[None].float()
+        small = self._small_encoder()
         with torch.inference_mode(), self._autocast():
-            x = self.model.preprocess(x)  # normalise and pad to 1024x1024
-            feats = self.model.image_encoder(x).float()
+            if small is None:
+                x = self.model.preprocess(x)  # normalise and pad to 1024x1024
+                feats = self.model.image_encoder(x).float()
+            else:  # the same normalisation, padded to the smaller canvas (zeros after normalising, as SAM)
+                side = small.canvas
+                x = (x - self.model.pixel_mean) / self.model.pixel_std
+                x = torch.nn.functional.pad(x, (0, side - x.shape[-1], 0, side - x.shape[-2]))
+                feats = small(x.to(self.model.image_encoder.neck[0].weight.dtype)).float()
         return _Embedding(feats, (h, w), (nh, nw), time.perf_counter() - t0)
+
+    def _small_encoder(self):
+        """MobileSAM's TinyViT on an ``encoder_canvas`` x ``encoder_canvas`` input, or None (use 1024)."""
+        side = int(self.params.encoder_canvas)
+        if (side >= SAM_INPUT_SIZE or not self.params.crop_embedding
+                or type(self.model.image_encoder).__name__ != "TinyViT"):
+            return None
+        enc = self._small
+        if enc is None or enc.canvas != side:
+            enc = _CanvasTinyViT(self.model.image_encoder, side, self._long_side)
+            self._small = enc
+        return enc
 
     def _embedding(self, image: np.ndarray) -> _Embedding:
         image = _check_image(image)
@@ -191,6 +260,7 @@ class SamSegmenter:
         """Continue on the CPU for good (a CPU copy of the network; the GPU one stays cached for others)."""
         if self.device != "cpu":
             self.model = _load_model(self.name, "cpu", False)[0]
+            self._small = None
         self.device, self.half = "cpu", False
         self.clear_cache()  # embeddings on the GPU are not reused
 

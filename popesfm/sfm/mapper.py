@@ -89,6 +89,12 @@ class MapperConfig:
     # the retry pass, whose extra pairs are where mirror-symmetric wrong matches come in (docs/benchmarks.md).
     min_silhouette_agreement: float = 0.5
     retry_min_silhouette_agreement: float = 0.975
+    # Before a veto, a mask that misses part of the object (SAM proposed one face of it) is completed: SAM,
+    # prompted with the box of the model's points as the pose projects them and with the mask's own
+    # interior, segments the view again; the pose is kept if the old mask lies inside the projected points'
+    # hull, the new mask contains the old one and agrees with the pose.  The completed silhouette serves
+    # the veto only (cache/silhouettes/); matching keeps the original mask.
+    complete_masks: bool = True
     camera_model: str = "SIMPLE_RADIAL"
     use_background: bool = False  # also match the static background (not object-centric)
     seed: int = 0
@@ -106,7 +112,9 @@ class ReconstructConfig:
     # A sparse matcher: a view's keypoints are the same in every pair it is matched in, so tracks chain
     # across views exactly (semi-dense matchers need quantisation and lose track continuity; measured on
     # synthetic scenes in docs/benchmarks.md).
-    models: ModelConfig = field(default_factory=lambda: ModelConfig(matcher="xfeat", descriptor="color"))
+    # 2048 keypoints per crop, all inside the object mask (docs/benchmarks.md, "Speed of the reconstruction")
+    models: ModelConfig = field(default_factory=lambda: ModelConfig(matcher="xfeat", descriptor="color",
+                                                                    max_keypoints=2048))
     mapper: MapperConfig = field(default_factory=MapperConfig)
     detect: Any = None  # popesfm.detect.DetectConfig (filled lazily)
     bundle: Any = None  # popesfm.geometry.bundle.BundleConfig (filled lazily)
@@ -829,7 +837,100 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
         run.checkpoint()
 
 
-def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera) -> float:
+def _hull(m: np.ndarray) -> np.ndarray:
+    """The filled convex hull of the (H, W) bool mask ``m`` (uint8 0/1)."""
+    import cv2
+
+    cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    out = np.zeros(m.shape, np.uint8)
+    cv2.fillPoly(out, [cv2.convexHull(np.concatenate(cs))], 1)
+    return out
+
+
+def _project_model(run: _Run, cam_from_world: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (COLMAP convention) of the model's points in front of the camera, and the in-front flags.
+    ``cam_from_world``: 3x4, pycolmap convention (X_cam = R X_world + t)."""
+    xyz = np.array([p.xyz for p in run.rec.points3D.values()]).reshape(-1, 3)
+    T = np.asarray(cam_from_world, float)
+    pc = xyz @ T[:, :3].T + T[:, 3]
+    front = pc[:, 2] > 1e-9
+    uv = camera.img_from_cam(pc[front]) if np.any(front) else np.zeros((0, 2))
+    return np.asarray(uv, float).reshape(-1, 2), front
+
+
+def _silhouette_file(run: _Run, v: View) -> Path:
+    return run.layout.cache / "silhouettes" / f"{v.name}.png"
+
+
+def _silhouette_mask(run: _Run, v: View) -> np.ndarray | None:
+    """The view's object mask for the veto: its completed silhouette when one was made, else its mask."""
+    if getattr(run, "layout", None) is not None:
+        f = _silhouette_file(run, v)
+        if f.is_file():
+            from ..io import load_mask
+
+            return load_mask(f)
+    return v.load_mask()
+
+
+def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_agreement: float) -> dict | None:
+    """Try to complete ``v``'s mask with SAM where the pose says the object is (see
+    ``MapperConfig.complete_masks``).  Returns the numbers of an adopted completion (the silhouette is then
+    saved for the veto) or None.  ``cam_from_world``: 3x4, pycolmap convention."""
+    import cv2
+
+    old = _silhouette_mask(run, v)
+    if old is None or not old.any():
+        return None
+    uv, front = _project_model(run, cam_from_world, camera)
+    h, w = old.shape
+    ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    if ok.sum() < 30:
+        return None
+    uv = uv[ok]
+    # 1. the old mask must lie inside the hull of the projected points: the pose puts the object where the
+    #    mask saw (part of) it, only larger
+    proj = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(proj, [cv2.convexHull(np.floor(uv).astype(np.int32))], 1)
+    r = max(2, int(round(0.01 * np.hypot(h, w))))
+    proj_d = cv2.dilate(proj, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    old_area = float(old.sum())
+    inside_old = float((old & proj_d).sum()) / old_area
+    if inside_old < 0.9:
+        return None
+    # 2. SAM: the box of the projected points and a point deep inside the old mask
+    lo, hi = np.percentile(uv, 2, axis=0), np.percentile(uv, 98, axis=0)
+    box = np.array([lo[0], lo[1], hi[0], hi[1]])
+    dist = cv2.distanceTransform(old.astype(np.uint8), cv2.DIST_L2, 5)
+    yx = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    seed = np.array([[yx[1] + 0.5, yx[0] + 0.5]])
+    try:
+        seg = run.model("models").segmenter
+        new = seg.segment(v.load(), points=seed, box=box, multimask=False).mask
+    except Exception as exc:  # completion is an extra check: it must never break the run
+        log.debug("mask completion of %s: %s", v.name, exc)
+        return None
+    # 3. the new mask holds the old one and matches the projected points' hull
+    if float((new & old).sum()) < 0.8 * old_area or new.sum() <= 1.05 * old_area:
+        return None
+    iou = float((new & (proj > 0)).sum()) / max(float((new | (proj > 0)).sum()), 1.0)
+    if iou < 0.5:
+        return None
+    agree = _silhouette_agreement(run, v, cam_from_world, camera, mask=new)
+    info = {"area_before": int(old_area), "area_after": int(new.sum()), "iou_with_projection": round(iou, 3),
+            "agreement_after": round(agree, 4)}
+    if not (np.isfinite(agree) and agree >= min_agreement):
+        return None
+    from ..io import save_mask
+
+    f = _silhouette_file(run, v)
+    f.parent.mkdir(parents=True, exist_ok=True)
+    save_mask(f, new)
+    return info
+
+
+def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera,
+                          mask: np.ndarray | None = None) -> float:
     """Fraction of the model's 3-D points that, seen from ``cam_from_world``, lie in front of the camera and
     project inside the convex hull of ``v``'s object mask, dilated by 1 % of the image diagonal, among those
     that project into the image or lie behind the camera (nan without a mask or points).
@@ -838,24 +939,18 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     all fall on the object's silhouette; a pose PnP found from a repeated or mirror-symmetric structure
     (lego seen from the back matched to its front) puts part of them off it.  The convex hull, not the
     mask itself, so that points hidden by an occluder in this view (cut out of its mask) still count as on
-    the object."""
+    the object.  ``mask``: use this (H, W) bool mask instead of the view's silhouette."""
     import cv2
 
     if run.cfg.mapper.use_background or run.rec.num_points3D() == 0:
         return float("nan")
-    m = v.load_mask()
+    m = _silhouette_mask(run, v) if mask is None else mask
     if m is None or not m.any():
         return float("nan")
-    cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    mask = np.zeros(m.shape, np.uint8)
-    cv2.fillPoly(mask, [cv2.convexHull(np.concatenate(cs))], 1)
-    xyz = np.array([p.xyz for p in run.rec.points3D.values()])
-    T = np.asarray(cam_from_world, float)
-    pc = xyz @ T[:, :3].T + T[:, 3]
-    front = pc[:, 2] > 1e-9
+    mask = _hull(m)
+    uv, front = _project_model(run, cam_from_world, camera)
     if not np.any(front):
         return 0.0
-    uv = camera.img_from_cam(pc[front])
     h, w = mask.shape
     r = max(2, int(round(0.01 * np.hypot(h, w))))
     dil = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
@@ -876,6 +971,14 @@ def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:
     except Exception as exc:  # the check must never break the run
         log.debug("pose veto: %s", exc)
         return ""
+    if np.isfinite(agree) and agree < min_agreement and run.cfg.mapper.complete_masks:
+        done = _complete_mask(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id), min_agreement)
+        if done is not None:
+            done["agreement_before"] = round(agree, 4)
+            v.info["mask_completed"] = done
+            log.info("%s: mask completed by the pose (%d -> %d px), agreement %.1f%% -> %.1f%%", v.name,
+                     done["area_before"], done["area_after"], 100 * agree, 100 * done["agreement_after"])
+            return ""
     if np.isfinite(agree) and agree < min_agreement:
         return (f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
                 f"project onto the object's silhouette (< {100 * min_agreement:.1f}%: a repeated "
