@@ -53,6 +53,26 @@ def split_seconds(report: dict) -> dict:
             "describe": st.get("describe", 0.0), "verify": st.get("verify", 0.0), "pairs": report.get("pairs", 0)}
 
 
+def mask_coverage(out: Path, gt_masks: Path) -> dict[str, float]:
+    """Per view: the fraction of its GT object mask that the mask in ``out/masks`` (the detector's) covers."""
+    from popesfm.io import load_mask
+
+    cov = {}
+    for g in sorted(Path(gt_masks).glob("*.png")):
+        m = Path(out) / "masks" / g.name
+        if g.name == "prompt.png" or not m.is_file():
+            continue
+        gm, dm = load_mask(g), load_mask(m)
+        cov[g.name] = float((gm & dm).sum()) / max(float(gm.sum()), 1.0)
+    return cov
+
+
+def coverage_line(cov: dict[str, float]) -> str:
+    c = np.array(list(cov.values()))
+    return (f"detector masks vs GT: {int((c < 0.8).sum())} of {len(c)} cover < 80 % of the object, "
+            f"{int((c < 0.5).sum())} < 50 % (min {c.min():.2f}, median {np.median(c):.2f})") if len(c) else ""
+
+
 def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None) -> dict:
     from popesfm.config import apply_overrides
     from popesfm.sfm.mapper import ReconstructConfig, reconstruct
@@ -85,7 +105,10 @@ def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | N
     r = {"n": n, "detector": detector, "cached": cached, "wall": wall, "cpu": cpu, "load": os.getloadavg()[0],
          "registered": res.num_registered, "RRA@5": ev["RRA@5"],
          "rot_med": ev.get("rot_err_aligned_median", float("nan")), "identity_RRA@5": base["RRA@5"],
-         "retry": res.report.get("retry", [])}
+         "retry": res.report.get("retry", []),
+         "completed_masks": {v["name"]: v["mask_completed"] for v in res.report["views"] if v.get("mask_completed")}}
+    if detector:
+        r["mask_coverage"] = mask_coverage(out, s.masks)
     r.update(split_seconds(res.report))
     return r
 
@@ -97,9 +120,17 @@ def main(argv=None) -> int:
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--seed-from", default=None, help="folder with outN[_det]/ of an earlier run: reuse its "
                     "cached detections and matches (the mapping is redone; detect / match times are then cached)")
+    ap.add_argument("--coverage", default=None, metavar="OUT",
+                    help="only print how much of each GT mask the detector masks of an earlier run's OUT cover "
+                         "(GT masks from OUT/../sceneN/scene/masks)")
     ap.add_argument("--work", default="/tmp/popesfm_bench_scaling")
     ap.add_argument("--out", default="/tmp/popesfm_bench_scaling/results.md")
     args = ap.parse_args(argv)
+    if args.coverage:
+        out = Path(args.coverage)
+        n = int("".join(ch for ch in out.name.split("_")[0] if ch.isdigit()))
+        print(coverage_line(mask_coverage(out, out.parent / f"scene{n}" / "scene" / "masks")))
+        return 0
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     work = Path(args.work)
     rows = ["| N | masks | registered | RRA@5 (identity) | rot. err. median deg | wall s (CPU s, load) | per added view s "
@@ -119,6 +150,8 @@ def main(argv=None) -> int:
                     f"({r['register']:.0f} + {r['triangulate']:.0f} + {r['local_ba']:.0f} s) | {r['global_ba']:.1f} "
                     f"({r['n_global_ba']}) | {r['match_per_view']:.2f} ({r['pairs']}) | {r['detect_per_view']:.2f} |")
         print(rows[-1], flush=True)
+        if r.get("mask_coverage"):
+            print(coverage_line(r["mask_coverage"]), flush=True)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text("\n".join(rows) + "\n")
         Path(args.out).with_suffix(".json").write_text(json.dumps(results, indent=1, default=float))

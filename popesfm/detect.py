@@ -349,10 +349,7 @@ class Detector:
             name = getattr(mm, "name", None)
             mcfg = getattr(self.models, "config", None)
             try:
-                from .pose import _matcher_overrides
-
-                kw = _matcher_overrides(mcfg) if mcfg is not None else {}
-                self._gm = build_matcher(name, mcfg, min_size=min(64, self.config.guide_prompt_size), **kw)
+                self._gm = build_matcher(name, mcfg, min_size=min(64, self.config.guide_prompt_size))
             except (TypeError, ValueError):
                 self._gm = mm
         return self._gm

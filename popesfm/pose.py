@@ -62,12 +62,6 @@ class PoseConfig:
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
 
 
-def _matcher_overrides(mc: ModelConfig) -> dict[str, Any]:
-    """MatcherConfig fields set through the ModelConfig (``--set models.max_keypoints=1024``)."""
-    k = getattr(mc, "max_keypoints", None)
-    return {} if k is None else {"max_keypoints": int(k)}
-
-
 class Models:
     """The three networks of the pose task, loaded once and shared by every call.
 
@@ -104,8 +98,7 @@ class Models:
         if self._matcher is None:
             from .models.match import build_matcher
 
-            self._matcher = build_matcher(self.config.matcher, self.config,
-                                          **_matcher_overrides(self.config))
+            self._matcher = build_matcher(self.config.matcher, self.config)
         return self._matcher
 
     def __repr__(self) -> str:

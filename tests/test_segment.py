@@ -90,7 +90,7 @@ def test_automatic_proposals(seg):
 def test_embedding_cache_and_features(seg, monkeypatch):
     img, _ = synthetic_view()  # encoded by the tests above (or here, once)
     seg.set_image(img)
-    key = S._image_key(img)
+    key = S.image_key(img)
     emb = seg._cache[key]
 
     def no_encode(image):

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import hashlib
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -476,12 +475,10 @@ class _LightGlueMatcher(_BaseMatcher):
         """:meth:`_extract`, remembered for the last ``feature_cache_size`` (image, mask) pairs."""
         if self.feature_cache_size <= 0:
             return self._extract(image, mask)
-        h = hashlib.blake2b(digest_size=16)
-        h.update(np.asarray(image.shape, np.int64).tobytes())
-        h.update(np.ascontiguousarray(image).data)
-        if mask is not None:
-            h.update(np.packbits(np.ascontiguousarray(mask, dtype=bool)).data)
-        key = (h.hexdigest(), mask is None, self.device, self.max_keypoints, self.detection_threshold)
+        from .segment import image_key
+
+        key = (image_key(image), None if mask is None else image_key(np.ascontiguousarray(mask, dtype=bool)),
+               self.device, self.max_keypoints, self.detection_threshold)
         hit = self._features.get(key)
         if hit is not None:
             self._features.move_to_end(key)
@@ -728,7 +725,8 @@ _CLASSES: dict[str, type[_BaseMatcher]] = {
 def build_matcher(name: str | None = None, config=None, **overrides: Any) -> Matcher:
     """Build the matcher ``name`` (default: ``config.matcher``) from a :class:`popesfm.config.ModelConfig`.
 
-    ``overrides`` set :class:`MatcherConfig` fields (``max_size=640``, ``max_keypoints=1024``, ...).
+    ``overrides`` set :class:`MatcherConfig` fields (``max_size=640``, ``max_keypoints=1024``, ...);
+    ``config.max_keypoints`` (``--set models.max_keypoints=N``) is the keypoint budget unless overridden.
     Weights are resolved immediately (a missing file raises
     :class:`~popesfm.models.weights.MissingWeightsError`); the networks load on the first ``match`` call and
     are cached per (backend, device, weight file).
@@ -744,6 +742,8 @@ def build_matcher(name: str | None = None, config=None, **overrides: Any) -> Mat
     bad = sorted(set(overrides) - fields)
     if bad:
         raise ValueError(f"unknown matcher option(s) {bad}; known: {', '.join(sorted(fields))}")
+    if getattr(config, "max_keypoints", None) is not None:
+        overrides.setdefault("max_keypoints", int(config.max_keypoints))
     cfg = MatcherConfig(**overrides)
     if getattr(config, "weights", None):
         _weights.update_explicit(config.weights)

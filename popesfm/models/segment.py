@@ -147,7 +147,8 @@ class _Embedding:
     seconds: float
 
 
-def _image_key(image: np.ndarray) -> tuple:
+def image_key(image: np.ndarray) -> tuple:
+    """A cache key of an array's content: (shape, dtype, 128-bit BLAKE2b of the bytes)."""
     arr = np.ascontiguousarray(image)
     return (arr.shape, str(arr.dtype), hashlib.blake2b(arr.data, digest_size=16).hexdigest())
 
@@ -234,7 +235,7 @@ class SamSegmenter:
 
     def _embedding(self, image: np.ndarray) -> _Embedding:
         image = _check_image(image)
-        key = _image_key(image)
+        key = image_key(image)
         with self._lock:
             hit = self._cache.get(key)
             if hit is not None:

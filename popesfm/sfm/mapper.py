@@ -837,14 +837,30 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
         run.checkpoint()
 
 
+def _fill_hull(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the filled convex hull of integer pixel ``points`` (N, 2) (x, y)."""
+    import cv2
+
+    out = np.zeros(shape, np.uint8)
+    cv2.fillPoly(out, [cv2.convexHull(np.asarray(points, np.int32).reshape(-1, 1, 2))], 1)
+    return out > 0
+
+
 def _hull(m: np.ndarray) -> np.ndarray:
-    """The filled convex hull of the (H, W) bool mask ``m`` (uint8 0/1)."""
+    """(H, W) bool: the filled convex hull of the (H, W) bool mask ``m``."""
     import cv2
 
     cs, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    out = np.zeros(m.shape, np.uint8)
-    cv2.fillPoly(out, [cv2.convexHull(np.concatenate(cs))], 1)
-    return out
+    return _fill_hull(np.concatenate(cs), m.shape)
+
+
+def _dilate_1pct(m: np.ndarray) -> np.ndarray:
+    """(H, W) bool ``m`` dilated by 1 % of the image diagonal (at least 2 px): the veto's tolerance."""
+    import cv2
+
+    h, w = m.shape
+    r = max(2, int(round(0.01 * np.hypot(h, w))))
+    return cv2.dilate(m.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
 
 
 def _project_model(run: _Run, cam_from_world: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
@@ -890,12 +906,9 @@ def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_a
     uv = uv[ok]
     # 1. the old mask must lie inside the hull of the projected points: the pose puts the object where the
     #    mask saw (part of) it, only larger
-    proj = np.zeros((h, w), np.uint8)
-    cv2.fillPoly(proj, [cv2.convexHull(np.floor(uv).astype(np.int32))], 1)
-    r = max(2, int(round(0.01 * np.hypot(h, w))))
-    proj_d = cv2.dilate(proj, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    proj = _fill_hull(np.floor(uv), (h, w))
     old_area = float(old.sum())
-    inside_old = float((old & proj_d).sum()) / old_area
+    inside_old = float((old & _dilate_1pct(proj)).sum()) / old_area
     if inside_old < 0.9:
         return None
     # 2. SAM: the box of the projected points and a point deep inside the old mask
@@ -913,7 +926,7 @@ def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_a
     # 3. the new mask holds the old one and matches the projected points' hull
     if float((new & old).sum()) < 0.8 * old_area or new.sum() <= 1.05 * old_area:
         return None
-    iou = float((new & (proj > 0)).sum()) / max(float((new | (proj > 0)).sum()), 1.0)
+    iou = float((new & proj).sum()) / max(float((new | proj).sum()), 1.0)
     if iou < 0.5:
         return None
     agree = _silhouette_agreement(run, v, cam_from_world, camera, mask=new)
@@ -940,20 +953,16 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     (lego seen from the back matched to its front) puts part of them off it.  The convex hull, not the
     mask itself, so that points hidden by an occluder in this view (cut out of its mask) still count as on
     the object.  ``mask``: use this (H, W) bool mask instead of the view's silhouette."""
-    import cv2
-
     if run.cfg.mapper.use_background or run.rec.num_points3D() == 0:
         return float("nan")
     m = _silhouette_mask(run, v) if mask is None else mask
     if m is None or not m.any():
         return float("nan")
-    mask = _hull(m)
     uv, front = _project_model(run, cam_from_world, camera)
     if not np.any(front):
         return 0.0
-    h, w = mask.shape
-    r = max(2, int(round(0.01 * np.hypot(h, w))))
-    dil = cv2.dilate(mask.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+    h, w = m.shape
+    dil = _dilate_1pct(_hull(m))
     u, vv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
     ok = (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
     inside = int(np.sum(dil[vv[ok], u[ok]]))
