@@ -1,6 +1,6 @@
 """Scaling of the incremental reconstruction with the number of views (synthetic scenes, 640x480).
 
-For each N (default 10, 20, 40, 80) a synthetic object-centric scene (``popesfm.synthetic``, seed 0, cameras
+For each N (default 10, 20, 40, 80) a synthetic object-centric scene (``popesfm.synthetic``, seed 0 or ``--seeds``, cameras
 evenly around the object) is reconstructed with the default models and the true intrinsics, and the report's
 timings are split into
 
@@ -53,34 +53,49 @@ def split_seconds(report: dict) -> dict:
             "describe": st.get("describe", 0.0), "verify": st.get("verify", 0.0), "pairs": report.get("pairs", 0)}
 
 
-def mask_coverage(out: Path, gt_masks: Path) -> dict[str, float]:
-    """Per view: the fraction of its GT object mask that the mask in ``out/masks`` (the detector's) covers."""
+def mask_coverage(out: Path, gt_masks: Path) -> dict[str, dict[str, float]]:
+    """Per view: ``coverage`` = the fraction of its GT object mask that the mask in ``out/masks`` (the
+    detector's) covers, ``iou`` = their intersection over union (0 for a view without a mask)."""
     from popesfm.io import load_mask
 
     cov = {}
     for g in sorted(Path(gt_masks).glob("*.png")):
-        m = Path(out) / "masks" / g.name
-        if g.name == "prompt.png" or not m.is_file():
+        if g.name == "prompt.png":
             continue
-        gm, dm = load_mask(g), load_mask(m)
-        cov[g.name] = float((gm & dm).sum()) / max(float(gm.sum()), 1.0)
+        m = Path(out) / "masks" / g.name
+        gm = load_mask(g)
+        dm = load_mask(m) if m.is_file() else np.zeros_like(gm)
+        inter = float((gm & dm).sum())
+        cov[g.name] = {"coverage": inter / max(float(gm.sum()), 1.0),
+                       "iou": inter / max(float((gm | dm).sum()), 1.0)}
     return cov
 
 
-def coverage_line(cov: dict[str, float]) -> str:
-    c = np.array(list(cov.values()))
+def coverage_line(cov: dict[str, dict[str, float]]) -> str:
+    c = np.array([v["coverage"] for v in cov.values()])
+    u = np.array([v["iou"] for v in cov.values()])
     return (f"detector masks vs GT: {int((c < 0.8).sum())} of {len(c)} cover < 80 % of the object, "
-            f"{int((c < 0.5).sum())} < 50 % (min {c.min():.2f}, median {np.median(c):.2f})") if len(c) else ""
+            f"{int((c < 0.5).sum())} < 50 % (min {c.min():.2f}, median {np.median(c):.2f}); "
+            f"IoU > 0.5: {int((u > 0.5).sum())}, > 0.8: {int((u > 0.8).sum())}, mean {u.mean():.2f}") if len(c) else ""
 
 
-def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None) -> dict:
+def mask_cell(cov: dict | None) -> str:
+    if not cov:
+        return "-"
+    u = np.array([v["iou"] for v in cov.values()])
+    return f"{int((u > 0.5).sum())}/{len(u)}"
+
+
+def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None,
+        scene_seed: int = 0) -> dict:
     from popesfm.config import apply_overrides
     from popesfm.sfm.mapper import ReconstructConfig, reconstruct
 
-    s = prepare_synthetic(work / f"scene{n}", views=n, seed=0)
+    tag = "" if scene_seed == 0 else f"_s{scene_seed}"  # seed 0 keeps the folder names of earlier runs
+    s = prepare_synthetic(work / f"scene{n}{tag}", views=n, seed=scene_seed)
     cfg = ReconstructConfig()
     apply_overrides(cfg, overrides)
-    out = work / f"out{n}{'_det' if detector else ''}"
+    out = work / f"out{n}{tag}{'_det' if detector else ''}"
     cached = False
     if seed is not None and (seed / "cache").is_dir():  # reuse an earlier run's detections / matches
         import shutil
@@ -102,7 +117,7 @@ def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | N
     ev = evaluate_poses(poses_of(res.reconstruction), s.gt)
     R0 = np.eye(3)
     base = evaluate_poses({k: (R0, -R0 @ (-(R.T @ tt))) for k, (R, tt) in s.gt.items()}, s.gt)
-    r = {"n": n, "detector": detector, "cached": cached, "wall": wall, "cpu": cpu, "load": os.getloadavg()[0],
+    r = {"n": n, "scene_seed": scene_seed, "detector": detector, "cached": cached, "wall": wall, "cpu": cpu, "load": os.getloadavg()[0],
          "registered": res.num_registered, "RRA@5": ev["RRA@5"],
          "rot_med": ev.get("rot_err_aligned_median", float("nan")), "identity_RRA@5": base["RRA@5"],
          "retry": res.report.get("retry", []),
@@ -117,44 +132,60 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--views", default="10,20,40,80")
     ap.add_argument("--detector", action="store_true", help="no GT masks: the detector finds the object")
+    ap.add_argument("--seeds", default="0", help="comma-separated seeds of the synthetic scenes (object, "
+                    "texture, distractors, cameras); one row per N and seed")
     ap.add_argument("--set", dest="overrides", action="append", default=[])
     ap.add_argument("--seed-from", default=None, help="folder with outN[_det]/ of an earlier run: reuse its "
                     "cached detections and matches (the mapping is redone; detect / match times are then cached)")
     ap.add_argument("--coverage", default=None, metavar="OUT",
                     help="only print how much of each GT mask the detector masks of an earlier run's OUT cover "
-                         "(GT masks from OUT/../sceneN/scene/masks)")
+                         "(GT masks from OUT/../sceneN[_sS]/scene/masks)")
     ap.add_argument("--work", default="/tmp/popesfm_bench_scaling")
     ap.add_argument("--out", default="/tmp/popesfm_bench_scaling/results.md")
     args = ap.parse_args(argv)
     if args.coverage:
         out = Path(args.coverage)
-        n = int("".join(ch for ch in out.name.split("_")[0] if ch.isdigit()))
-        print(coverage_line(mask_coverage(out, out.parent / f"scene{n}" / "scene" / "masks")))
+        scene = "scene" + out.name[len("out"):].removesuffix("_det")  # outN[_sS][_det] -> sceneN[_sS]
+        print(coverage_line(mask_coverage(out, out.parent / scene / "scene" / "masks")))
         return 0
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     work = Path(args.work)
-    rows = ["| N | masks | registered | RRA@5 (identity) | rot. err. median deg | wall s (CPU s, load) | per added view s "
-            "(PnP + triangulation + local BA) | global BA s (count) | match s / view (pairs) | detect s / view |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| N | seed | masks | registered | RRA@5 (identity) | rot. err. median deg | wall s (CPU s, load) | per added view s "
+            "(PnP + triangulation + local BA) | global BA s (count) | match s / view (pairs) | detect s / view | detector masks IoU > 0.5 |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     results = []
-    for n in [int(v) for v in args.views.split(",")]:
-        print(f"N = {n} ...", flush=True)
+    runs = [(int(n), int(sd)) for n in args.views.split(",") for sd in args.seeds.split(",")]
+    for n, sd in runs:
+        print(f"N = {n}, seed {sd} ...", flush=True)
+        tag = "" if sd == 0 else f"_s{sd}"
         seed = None
         if args.seed_from:
-            seed = Path(args.seed_from) / f"out{n}{'_det' if args.detector else ''}"
-        r = run(n, work, args.detector, args.overrides, seed)
+            seed = Path(args.seed_from) / f"out{n}{tag}{'_det' if args.detector else ''}"
+        r = run(n, work, args.detector, args.overrides, seed, scene_seed=sd)
         results.append(r)
-        rows.append(f"| {n} | {'detector' if args.detector else 'GT'}{' (cached matches)' if r['cached'] else ''} | {r['registered']}/{n} | {r['RRA@5']:.3f} "
+        rows.append(f"| {n} | {sd} | {'detector' if args.detector else 'GT'}{' (cached matches)' if r['cached'] else ''} | {r['registered']}/{n} | {r['RRA@5']:.3f} "
                     f"({r['identity_RRA@5']:.3f}) | {r['rot_med']:.2f} | {r['wall']:.0f} ({r['cpu']:.0f}, {r['load']:.1f}) | "
                     f"{r['per_added_view']:.2f} "
                     f"({r['register']:.0f} + {r['triangulate']:.0f} + {r['local_ba']:.0f} s) | {r['global_ba']:.1f} "
-                    f"({r['n_global_ba']}) | {r['match_per_view']:.2f} ({r['pairs']}) | {r['detect_per_view']:.2f} |")
+                    f"({r['n_global_ba']}) | {r['match_per_view']:.2f} ({r['pairs']}) | {r['detect_per_view']:.2f} | "
+                    f"{mask_cell(r.get('mask_coverage'))} |")
         print(rows[-1], flush=True)
         if r.get("mask_coverage"):
             print(coverage_line(r["mask_coverage"]), flush=True)
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text("\n".join(rows) + "\n")
         Path(args.out).with_suffix(".json").write_text(json.dumps(results, indent=1, default=float))
+    if len(results) > 1:  # totals over the rows
+        reg = sum(r["registered"] for r in results)
+        tot = sum(r["n"] for r in results)
+        rra = np.mean([r["RRA@5"] for r in results])
+        covs = [r["mask_coverage"] for r in results if r.get("mask_coverage")]
+        good = sum(int(v["iou"] > 0.5) for c in covs for v in c.values())
+        nm = sum(len(c) for c in covs)
+        rows.append(f"| all | {len(results)} runs | | {reg}/{tot} | mean {rra:.3f} | median of rows "
+                    f"{np.median([r['rot_med'] for r in results]):.2f} | {sum(r['wall'] for r in results):.0f} total | "
+                    f"| | | | {f'{good}/{nm}' if nm else '-'} |")
+        Path(args.out).write_text("\n".join(rows) + "\n")
     print("\n".join(rows))
     return 0
 

@@ -85,11 +85,12 @@ def grid_boxes(h: int, w: int, n: int) -> np.ndarray:
 
 
 _KEYS = {"iou": ("pred_iou_thresh", float), "stab": ("stability_score_thresh", float),
-         "max": ("max_proposals", int), "bs": ("points_per_batch", int), "canvas": ("encoder_canvas", int)}
+         "max": ("max_proposals", int), "bs": ("points_per_batch", int), "canvas": ("encoder_canvas", int),
+         "stem": ("stem_margin", int)}
 
 
 def parse_settings(text: str) -> list[dict]:
-    """Items "L:n[:skip][:single][:iou=X][:stab=X][:max=N][:canvas=N]" separated by commas, e.g. "1024:16,640:12:skip";
+    """Items "L:n[:skip][:single][:iou=X][:stab=X][:max=N][:canvas=N][:stem=N]" separated by commas, e.g. "1024:16,640:12:skip";
     unspecified keys take the SegmenterParams defaults."""
     out = []
     for item in text.split(","):

@@ -21,6 +21,8 @@ class ModelConfig:
     # matcher keypoint budget per image (None = the backend's default, see popesfm.models.match.BACKENDS);
     # spent inside the object mask where one is given
     max_keypoints: int | None = None
+    # side of the square canvas MobileSAM's image encoder runs on (popesfm.models.segment.SegmenterParams)
+    encoder_canvas: int = 1024
     device: str = "auto"  # auto = cuda if available, else cpu
     weights: dict[str, str] = field(default_factory=dict)  # explicit weight paths: {"mobilesam": "/p/x.pt"}
     allow_download: bool = False  # fetch missing weights from their public URL (needs network)

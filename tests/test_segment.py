@@ -259,3 +259,44 @@ def test_small_encoder_canvas_matches_the_full_one(seg):
     # without the decoder's crop to the image's cells the small canvas is not used
     nocrop = S.SamSegmenter(seg.model, "mobilesam", params=S.SegmenterParams(crop_embedding=False))
     assert nocrop._small_encoder() is None
+
+
+@pytest.mark.parametrize("shape", [(240, 320), (320, 240), (512, 512)])
+def test_stem_crop_gives_the_whole_canvas_embedding(seg, shape):
+    """The default 1024 canvas runs TinyViT's convolution stem only over the image and a margin: the
+    embedding equals the whole canvas's (SAM's own forward), for landscape, portrait and square images; a
+    margin below the stem's receptive field would not be exact and is refused."""
+    import torch
+
+    img, _ = synthetic_view(*shape, seed=3)
+    whole = S.SamSegmenter(seg.model, "mobilesam", params=S.SegmenterParams(input_long_side=512, stem_margin=0),
+                           resize_cls=type(seg._resize))
+    assert seg.params.stem_margin == 32 and seg._stem_crop_encoder() is not None
+    assert whole._stem_crop_encoder() is None
+    a, b = whole._encode(img).features, seg._encode(img).features
+    assert torch.allclose(a, b, rtol=0, atol=1e-5 * float(a.abs().max()))
+    # the stem really was cropped: a wrong blank canvas changes the cells outside the image's crop
+    enc = seg._stem_crop_encoder()
+    saved = dict(enc._blank)
+    try:
+        enc._blank = {k: v + 1.0 for k, v in saved.items()}
+        c = seg._encode(img).features
+    finally:
+        enc._blank = saved
+    assert not torch.allclose(a, c, atol=1e-3)
+    with pytest.raises(ValueError, match="stem_margin"):
+        S._StemCropTinyViT(seg.model.image_encoder, 8)
+
+
+def test_encoder_canvas_is_a_model_setting():
+    """`--set models.encoder_canvas=512` reaches the segmenter (explicit params still win)."""
+    from popesfm.config import apply_overrides
+    from popesfm.sfm.mapper import ReconstructConfig
+
+    cfg = ReconstructConfig()
+    assert cfg.models.encoder_canvas == 1024
+    apply_overrides(cfg, ["models.encoder_canvas=512"])
+    seg = S.build_segmenter("mobilesam", cfg.models)
+    assert seg.params.encoder_canvas == 512 and seg._small_encoder() is not None
+    own = S.build_segmenter("mobilesam", cfg.models, params=S.SegmenterParams())
+    assert own.params.encoder_canvas == 1024

@@ -70,6 +70,12 @@ class SegmenterParams:
     # absolute position embeddings) always use 1024.  Needs crop_embedding (the decoder sees only the
     # image's cells).
     encoder_canvas: int = 1024
+    # On SAM's 1024 canvas, MobileSAM's convolution stem and first stage (half the encoder's time: pure
+    # convolutions, receptive field 15 px) run only over the image and this margin (px, >= 16); every
+    # other cell is taken from the same layers run once on a blank canvas.  Exact: a cell whose receptive
+    # field holds only padding has the blank canvas's value, the others are computed as SAM does (tests
+    # compare with the whole canvas).  0 = run the whole canvas.
+    stem_margin: int = 32
     skip_covered: bool = False  # skip grid points already inside a kept mask (coarse points first)
     embedding_cache: int = 4  # image embeddings kept in memory (LRU)
 
@@ -139,6 +145,65 @@ class _CanvasTinyViT:
         return e.neck(x)
 
 
+class _StemCropTinyViT:
+    """MobileSAM's TinyViT on SAM's 1024x1024 canvas, with the convolution stem and first stage computed
+    only where the image is.
+
+    ``patch_embed`` (two stride-2 3x3 convolutions) and ``layers[0]`` (two MBConv blocks with 3x3 depthwise
+    convolutions, then a PatchMerging with a stride-2 3x3 depthwise convolution) are convolutions only: the
+    stage-1 cell covering input pixels [8i, 8i + 8) sees pixels [8i - 15, 8i + 15] (stem 4i +- 3 at 1/4,
+    +-2 from the two MBConvs, then 2i +- 1 at the merge).  SAM's input is the resized image at the top-left
+    and zeros elsewhere, so a cell whose receptive field lies in the zeros equals the same cell of a blank
+    canvas, computed once.  The image plus two ``margin`` bands (whole 32-px blocks) is run for real; its
+    cells up to one margin short of that crop's border are kept, the rest come from the blank canvas.  With
+    ``margin`` >= 16 the kept cells never see the crop's border and the others see only zeros, so the
+    windowed-attention stages and the neck get exactly SAM's stage-1 input (tests compare with the whole
+    canvas).
+    """
+
+    RECEPTIVE_PX = 16  # the smallest margin that keeps the result exact (see above)
+
+    def __init__(self, encoder: Any, margin: int):
+        if margin < self.RECEPTIVE_PX:
+            raise ValueError(f"segmenter stem_margin must be 0 or >= {self.RECEPTIVE_PX} px, got {margin}")
+        self.encoder = encoder
+        self.margin = int(margin)
+        self._blank: dict[tuple, Any] = {}
+
+    def _stem(self, x):
+        return self.encoder.layers[0](self.encoder.patch_embed(x))
+
+    def __call__(self, x, image_hw: tuple[int, int]):
+        """``x``: SAM's normalised, zero-padded (1, 3, 1024, 1024) input; ``image_hw``: the resized image's
+        size inside it (top-left).  Returns the (1, 256, 64, 64) embedding."""
+        import torch
+
+        e = self.encoder
+        side = x.shape[-1]
+        m = self.margin
+        sh, sw = (min(side, -(-(v + 2 * m) // 32) * 32) for v in image_hw)
+        if sh * sw > 0.6 * side * side:  # little to save
+            return e(x)
+        key = (x.dtype, x.device, side)
+        blank = self._blank.get(key)
+        if blank is None:
+            blank = self._stem(torch.zeros_like(x))
+            self._blank[key] = blank
+        c = blank.shape[-1]
+        g = side // 8
+        y = self._stem(x[:, :, :sh, :sw]).reshape(1, sh // 8, sw // 8, c)
+        kh = sh // 8 if sh == side else (sh - m) // 8  # cells whose receptive field lies inside the crop
+        kw = sw // 8 if sw == side else (sw - m) // 8
+        out = blank.reshape(1, g, g, c).clone()
+        out[:, :kh, :kw] = y[:, :kh, :kw]
+        t = out.reshape(1, g * g, c)
+        for layer in e.layers[1:]:
+            t = layer(t)
+        b, n, c = t.shape
+        cells = int(round(n ** 0.5))
+        return e.neck(t.view(b, cells, cells, c).permute(0, 3, 1, 2))
+
+
 @dataclass
 class _Embedding:
     features: Any  # torch.Tensor (1, C, h, w) on the model's device: 64x64 (SAM) or encoder_canvas / 16
@@ -180,6 +245,7 @@ class SamSegmenter:
         self._resize = resize_cls(self._long_side) if resize_cls is not None else None
         self._cache: OrderedDict[tuple, _Embedding] = OrderedDict()
         self._small: _CanvasTinyViT | None = None  # the encoder on a smaller canvas (built on first use)
+        self._stem_crop: _StemCropTinyViT | None = None  # the 1024 canvas with the stem run on the image only
         self._lock = threading.Lock()
         self.last_timing: dict[str, float] = {}
 
@@ -213,13 +279,23 @@ class SamSegmenter:
         with torch.inference_mode(), self._autocast():
             if small is None:
                 x = self.model.preprocess(x)  # normalise and pad to 1024x1024
-                feats = self.model.image_encoder(x).float()
+                stem = self._stem_crop_encoder()
+                feats = (self.model.image_encoder(x) if stem is None else stem(x, (nh, nw))).float()
             else:  # the same normalisation, padded to the smaller canvas (zeros after normalising, as SAM)
                 side = small.canvas
                 x = (x - self.model.pixel_mean) / self.model.pixel_std
                 x = torch.nn.functional.pad(x, (0, side - x.shape[-1], 0, side - x.shape[-2]))
                 feats = small(x.to(self.model.image_encoder.neck[0].weight.dtype)).float()
         return _Embedding(feats, (h, w), (nh, nw), time.perf_counter() - t0)
+
+    def _stem_crop_encoder(self):
+        """The 1024-canvas TinyViT with its convolution stem run over the image only, or None."""
+        margin = int(self.params.stem_margin)
+        if margin <= 0 or type(self.model.image_encoder).__name__ != "TinyViT":
+            return None
+        if self._stem_crop is None or self._stem_crop.margin != margin:
+            self._stem_crop = _StemCropTinyViT(self.model.image_encoder, margin)
+        return self._stem_crop
 
     def _small_encoder(self):
         """MobileSAM's TinyViT on an ``encoder_canvas`` x ``encoder_canvas`` input, or None (use 1024)."""
@@ -588,7 +664,7 @@ def build_segmenter(name: str | None = None, config: Any = None,
     if config.weights:
         _weights.set_explicit(config.weights)
     device = get_device(config.device)
-    params = params or SegmenterParams()
+    params = params or SegmenterParams(encoder_canvas=int(config.encoder_canvas))
     model, resize_cls = _load_model(name, device, config.allow_download)
     sk = (name, device, params, id(model), bool(config.half))
     with _CACHE_LOCK:
