@@ -28,6 +28,16 @@ class ModelConfig:
     allow_download: bool = False  # fetch missing weights from their public URL (needs network)
     half: bool = True  # half precision on GPU where the backend supports it
 
+    def check(self) -> None:
+        """Raise ValueError (one line) for a value no backend can use."""
+        c = self.encoder_canvas
+        if not isinstance(c, int) or c % 64 or not 512 <= c <= 1024:  # it holds the image resized to 512 px
+            raise ValueError(f"models.encoder_canvas must be 512, 576, ... or 1024 (a multiple of 64 that holds "
+                             f"the image resized to 512 px), got {c!r}")
+        k = self.max_keypoints
+        if k is not None and (not isinstance(k, int) or k < 1):
+            raise ValueError(f"models.max_keypoints must be a positive integer or null, got {k!r}")
+
 
 def _coerce(value: str, current: Any) -> Any:
     if isinstance(current, bool):
@@ -70,6 +80,9 @@ def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:
             raise ValueError(f"unknown config key {path!r} (known here: {names})")
         try:
             setattr(obj, key, _coerce(value, getattr(obj, key)))
+            check = getattr(obj, "check", None)
+            if callable(check):
+                check()
         except ValueError as exc:
             raise ValueError(f"bad value for {path!r}: {exc}") from None
     return cfg

@@ -300,3 +300,15 @@ def test_encoder_canvas_is_a_model_setting():
     assert seg.params.encoder_canvas == 512 and seg._small_encoder() is not None
     own = S.build_segmenter("mobilesam", cfg.models, params=S.SegmenterParams())
     assert own.params.encoder_canvas == 1024
+
+
+def test_a_bad_encoder_canvas_is_a_one_line_config_error():
+    from popesfm.config import apply_overrides
+    from popesfm.sfm.mapper import ReconstructConfig
+
+    for bad in ("500", "448", "2048"):
+        with pytest.raises(ValueError, match="models.encoder_canvas must be 512, 576"):
+            apply_overrides(ReconstructConfig(), [f"models.encoder_canvas={bad}"])
+    with pytest.raises(ValueError, match="max_keypoints must be a positive integer"):
+        apply_overrides(ReconstructConfig(models=ModelConfig(max_keypoints=None)), ["models.max_keypoints=0"])
+    assert apply_overrides(ReconstructConfig(), ["models.encoder_canvas=576"]).models.encoder_canvas == 576
