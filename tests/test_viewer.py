@@ -236,8 +236,12 @@ def _red(img: np.ndarray) -> int:
 def test_view_command_renders_cloud_and_status_list(tmp_path, browser):
     out = tmp_path / "out"
     make_output(out, n_views=6, n_points=3000, registered=5)
+    # SIGINT at its default in the child, whatever this process inherited: a test suite started as a
+    # background job (`make test &`) ignores SIGINT, the child would inherit that and Python would then
+    # install no KeyboardInterrupt handler (so the Ctrl-C below would go unheard)
     proc = subprocess.Popen([sys.executable, "-m", "popesfm", "view", str(out), "--port", "0"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         m = re.search(r"(http://127\.0\.0\.1:\d+)", line)
@@ -255,7 +259,9 @@ def test_view_command_renders_cloud_and_status_list(tmp_path, browser):
         assert img.shape == (800, 1280, 3)
         assert count_color(img, (255, 140, 0), tol=40) > 200  # the orange prompt frustum
         proc.send_signal(signal.SIGINT)  # Ctrl-C stops the server cleanly
-        assert proc.wait(timeout=15) == 0
+        # communicate, not wait: it drains the pipe, which a chatty server could otherwise fill and block on
+        rest, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, rest[-2000:]
     finally:
         if proc.poll() is None:
             proc.terminate()
