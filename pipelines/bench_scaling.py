@@ -79,6 +79,42 @@ def coverage_line(cov: dict[str, dict[str, float]]) -> str:
             f"IoU > 0.5: {int((u > 0.5).sum())}, > 0.8: {int((u > 0.8).sum())}, mean {u.mean():.2f}") if len(c) else ""
 
 
+def contact_sheet(out: Path, scene: Path, cov: dict, png: Path, tile: tuple[int, int] = (240, 180),
+                  cols: int = 5) -> None:
+    """The prompt, then every view with its detector mask (red tint) and the GT object outline (green),
+    labelled with the view's status, its re-rank criterion and the mask's IoU with the GT."""
+    import cv2
+
+    from popesfm.io import load_image, load_mask
+    from popesfm.sfm.state import read_report
+
+    rep = {v["name"]: v for v in read_report(out)["views"]}
+    tiles = []
+    p = load_image(scene / "prompt.png")
+    tiles.append(cv2.resize(p, tile, interpolation=cv2.INTER_AREA))
+    cv2.putText(tiles[0], "prompt", (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    for name, q in cov.items():
+        img = load_image(scene / "images" / name).copy()
+        m = out / "masks" / name
+        if m.is_file():
+            dm = load_mask(m)
+            img[dm] = (0.5 * img[dm] + np.array([127, 0, 0])).astype(np.uint8)
+        gm = load_mask(scene / "masks" / name).astype(np.uint8)
+        cs, _ = cv2.findContours(gm, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(img, cs, -1, (0, 255, 0), 2)
+        t = cv2.resize(img, tile, interpolation=cv2.INTER_AREA)
+        v = rep.get(name, {})
+        label = f"{name} {v.get('status', '?')[:4]} c{v.get('detection', {}).get('score', 0.0):.2f} IoU {q['iou']:.2f}"
+        cv2.rectangle(t, (0, 0), (tile[0], 20), (0, 0, 0), -1)
+        cv2.putText(t, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(t)
+    while len(tiles) % cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    sheet = np.vstack([np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)])
+    png.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(png), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 85])
+
+
 def mask_cell(cov: dict | None) -> str:
     if not cov:
         return "-"
@@ -140,13 +176,20 @@ def main(argv=None) -> int:
     ap.add_argument("--coverage", default=None, metavar="OUT",
                     help="only print how much of each GT mask the detector masks of an earlier run's OUT cover "
                          "(GT masks from OUT/../sceneN[_sS]/scene/masks)")
+    ap.add_argument("--sheet", default=None, metavar="PNG",
+                    help="with --coverage: also draw every view with its detector mask (red) and the GT outline "
+                         "(green), labelled with status, re-rank criterion and IoU, into PNG (.jpg: JPEG)")
     ap.add_argument("--work", default="/tmp/popesfm_bench_scaling")
     ap.add_argument("--out", default="/tmp/popesfm_bench_scaling/results.md")
     args = ap.parse_args(argv)
     if args.coverage:
         out = Path(args.coverage)
         scene = "scene" + out.name[len("out"):].removesuffix("_det")  # outN[_sS][_det] -> sceneN[_sS]
-        print(coverage_line(mask_coverage(out, out.parent / scene / "scene" / "masks")))
+        cov = mask_coverage(out, out.parent / scene / "scene" / "masks")
+        print(coverage_line(cov))
+        if args.sheet:
+            contact_sheet(out, out.parent / scene / "scene", cov, Path(args.sheet))
+            print(f"wrote {args.sheet}")
         return 0
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     work = Path(args.work)
