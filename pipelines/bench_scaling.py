@@ -122,12 +122,17 @@ def mask_cell(cov: dict | None) -> str:
     return f"{int((u > 0.5).sum())}/{len(u)}"
 
 
+def _tag(scene_seed: int) -> str:
+    """Folder-name suffix of a scene seed; seed 0 keeps the names of runs from before ``--seeds``."""
+    return "" if scene_seed == 0 else f"_s{scene_seed}"
+
+
 def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None,
         scene_seed: int = 0) -> dict:
     from popesfm.config import apply_overrides
     from popesfm.sfm.mapper import ReconstructConfig, reconstruct
 
-    tag = "" if scene_seed == 0 else f"_s{scene_seed}"  # seed 0 keeps the folder names of earlier runs
+    tag = _tag(scene_seed)
     s = prepare_synthetic(work / f"scene{n}{tag}", views=n, seed=scene_seed)
     cfg = ReconstructConfig()
     apply_overrides(cfg, overrides)
@@ -200,7 +205,7 @@ def main(argv=None) -> int:
     runs = [(int(n), int(sd)) for n in args.views.split(",") for sd in args.seeds.split(",")]
     for n, sd in runs:
         print(f"N = {n}, seed {sd} ...", flush=True)
-        tag = "" if sd == 0 else f"_s{sd}"
+        tag = _tag(sd)
         seed = None
         if args.seed_from:
             seed = Path(args.seed_from) / f"out{n}{tag}{'_det' if args.detector else ''}"

@@ -30,10 +30,12 @@ class ModelConfig:
 
     def check(self) -> None:
         """Raise ValueError (one line) for a value no backend can use."""
-        c = self.encoder_canvas
-        if not isinstance(c, int) or c % 64 or not 512 <= c <= 1024:  # it holds the image resized to 512 px
-            raise ValueError(f"models.encoder_canvas must be 512, 576, ... or 1024 (a multiple of 64 that holds "
-                             f"the image resized to 512 px), got {c!r}")
+        from .models.segment import SAM_INPUT_SIZE, SegmenterParams
+
+        c, lo = self.encoder_canvas, SegmenterParams().input_long_side  # the canvas holds the resized image
+        if not isinstance(c, int) or c % 64 or not lo <= c <= SAM_INPUT_SIZE:
+            raise ValueError(f"models.encoder_canvas must be {lo}, {lo + 64}, ... or {SAM_INPUT_SIZE} (a multiple of "
+                             f"64 that holds the image resized to {lo} px), got {c!r}")
         k = self.max_keypoints
         if k is not None and (not isinstance(k, int) or k < 1):
             raise ValueError(f"models.max_keypoints must be a positive integer or null, got {k!r}")

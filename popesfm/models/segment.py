@@ -136,13 +136,16 @@ class _CanvasTinyViT:
         self.cells = side // SAM_EMBED_STRIDE
 
     def __call__(self, x):
-        e = self.encoder
-        x = e.patch_embed(x)
-        for layer in e.layers:
-            x = layer(x)
-        b, _, c = x.shape
-        x = x.view(b, self.cells, self.cells, c).permute(0, 3, 1, 2)
-        return e.neck(x)
+        return _tinyvit_tail(self.encoder, self.encoder.patch_embed(x), 0, self.cells)
+
+
+def _tinyvit_tail(encoder: Any, x, first_layer: int, cells: int):
+    """TinyViT's forward from ``layers[first_layer]`` on: the remaining stages, then the token sequence as a
+    ``cells`` x ``cells`` grid through the neck (as ``TinyViT.forward_features``, whose grid is fixed at 64)."""
+    for layer in encoder.layers[first_layer:]:
+        x = layer(x)
+    b, _, c = x.shape
+    return encoder.neck(x.view(b, cells, cells, c).permute(0, 3, 1, 2))
 
 
 class _StemCropTinyViT:
@@ -196,12 +199,7 @@ class _StemCropTinyViT:
         kw = sw // 8 if sw == side else (sw - m) // 8
         out = blank.reshape(1, g, g, c).clone()
         out[:, :kh, :kw] = y[:, :kh, :kw]
-        t = out.reshape(1, g * g, c)
-        for layer in e.layers[1:]:
-            t = layer(t)
-        b, n, c = t.shape
-        cells = int(round(n ** 0.5))
-        return e.neck(t.view(b, cells, cells, c).permute(0, 3, 1, 2))
+        return _tinyvit_tail(e, out.reshape(1, g * g, c), 1, side // SAM_EMBED_STRIDE)
 
 
 @dataclass

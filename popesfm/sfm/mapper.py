@@ -898,7 +898,8 @@ def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_a
     old = _silhouette_mask(run, v)
     if old is None or not old.any():
         return None
-    uv, front = _project_model(run, cam_from_world, camera)
+    projected = _project_model(run, cam_from_world, camera)
+    uv, front = projected
     h, w = old.shape
     ok = (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     if ok.sum() < 30:
@@ -929,7 +930,7 @@ def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_a
     iou = float((new & proj).sum()) / max(float((new | proj).sum()), 1.0)
     if iou < 0.5:
         return None
-    agree = _silhouette_agreement(run, v, cam_from_world, camera, mask=new)
+    agree = _silhouette_agreement(run, v, cam_from_world, camera, mask=new, projected=projected)
     info = {"area_before": int(old_area), "area_after": int(new.sum()), "iou_with_projection": round(iou, 3),
             "agreement_after": round(agree, 4)}
     if not (np.isfinite(agree) and agree >= min_agreement):
@@ -943,7 +944,7 @@ def _complete_mask(run: _Run, v: View, cam_from_world: np.ndarray, camera, min_a
 
 
 def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera,
-                          mask: np.ndarray | None = None) -> float:
+                          mask: np.ndarray | None = None, projected: tuple | None = None) -> float:
     """Fraction of the model's 3-D points that, seen from ``cam_from_world``, lie in front of the camera and
     project inside the convex hull of ``v``'s object mask, dilated by 1 % of the image diagonal, among those
     that project into the image or lie behind the camera (nan without a mask or points).
@@ -952,13 +953,14 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     all fall on the object's silhouette; a pose PnP found from a repeated or mirror-symmetric structure
     (lego seen from the back matched to its front) puts part of them off it.  The convex hull, not the
     mask itself, so that points hidden by an occluder in this view (cut out of its mask) still count as on
-    the object.  ``mask``: use this (H, W) bool mask instead of the view's silhouette."""
+    the object.  ``mask``: use this (H, W) bool mask instead of the view's silhouette; ``projected``: the
+    model's projection from this pose when already computed (:func:`_project_model`'s result)."""
     if run.cfg.mapper.use_background or run.rec.num_points3D() == 0:
         return float("nan")
     m = _silhouette_mask(run, v) if mask is None else mask
     if m is None or not m.any():
         return float("nan")
-    uv, front = _project_model(run, cam_from_world, camera)
+    uv, front = _project_model(run, cam_from_world, camera) if projected is None else projected
     if not np.any(front):
         return 0.0
     h, w = m.shape
