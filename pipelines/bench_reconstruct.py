@@ -2,8 +2,9 @@
 
 For each object-centric set (synthetic, DTU scan24 / scan37 with masks, lego) it runs
 
-* ``popesfm``: ``reconstruct`` with the object masks given (``--masks``; the detector is benchmarked in
-  pipelines/lmo.py) and the true intrinsics, default matcher;
+* ``popesfm``: ``reconstruct`` with the object masks given (``--masks``) and the true intrinsics,
+  default matcher; ``popesfm-detector``: the same without masks (the product path: the detector finds the
+  object in every view and segments the prompt);
 * ``colmap-sift``: ``pycolmap.extract_features`` (SIFT, the same masks as ``mask_path``, the same fixed
   intrinsics) → ``match_exhaustive`` → ``incremental_mapping`` (the largest model is scored);
 * ``identity``: the trivial baseline (every camera with the same rotation) for the pairwise metrics;
@@ -32,7 +33,8 @@ from datasets import MultiViewSet, kstr, prepare_dtu, prepare_lego, prepare_synt
 from popesfm.eval.reconstruction import evaluate_poses, poses_of  # noqa: E402
 
 
-def run_popesfm(s: MultiViewSet, work: Path, matcher: str | None, overrides: list[str]) -> dict:
+def run_popesfm(s: MultiViewSet, work: Path, matcher: str | None, overrides: list[str],
+                detector: bool = False) -> dict:
     from popesfm.config import apply_overrides
     from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
 
@@ -40,16 +42,17 @@ def run_popesfm(s: MultiViewSet, work: Path, matcher: str | None, overrides: lis
     if matcher:
         cfg.models.matcher = matcher
     apply_overrides(cfg, overrides)
-    out = work / "popesfm"
+    out = work / ("popesfm-detector" if detector else "popesfm")
+    label = f"popesfm ({cfg.models.matcher}{', detector' if detector else ''})"
     t = time.time()
     try:
         res = reconstruct(s.images, s.prompt, out, cfg, intrinsics=kstr(s.K), prompt_intrinsics=kstr(s.prompt_K),
-                          masks=s.masks, overwrite=True)
+                          masks=None if detector else s.masks, overwrite=True)
     except ReconstructError as exc:
-        return {"method": "popesfm", "error": str(exc), "seconds": time.time() - t, "registered": 0}
+        return {"method": label, "error": str(exc), "seconds": time.time() - t, "registered": 0}
     sec = time.time() - t
     ev = evaluate_poses(poses_of(res.reconstruction), s.gt)
-    ev.update({"method": f"popesfm ({cfg.models.matcher})", "seconds": sec,
+    ev.update({"method": label, "seconds": sec,
                "reproj": res.report["totals"]["mean_reprojection_error"],
                "points": res.report["totals"]["points"],
                "stage_seconds": res.report["totals"].get("stage_seconds", {})})
@@ -149,8 +152,8 @@ def main(argv=None) -> int:
         for m in args.methods.split(","):
             m = m.strip()
             print(f"[{name}] {m} ...", flush=True)
-            if m == "popesfm":
-                r = run_popesfm(s, w, args.matcher, args.overrides)
+            if m in ("popesfm", "popesfm-detector"):
+                r = run_popesfm(s, w, args.matcher, args.overrides, detector=m == "popesfm-detector")
             elif m == "colmap":
                 r = run_colmap(s, w)
             elif m == "identity":

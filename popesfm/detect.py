@@ -21,7 +21,13 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    is the fraction of the matches whose confidence is at least ``sigma`` (here the denominator is at least
    ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.  The
    criterion is chosen per matcher (see below).  ``mode="global-only"`` skips this step (top-1 of the
-   retrieval, the paper's ablation row).
+   retrieval, the paper's ablation row).  ``select="subject"`` (the reconstruction's default) replaces
+   the re-rank by a prior of photos taken of one object: among the top-K, the proposal with the largest
+   area per distance of its centroid from the image centre (:func:`subject_score`), unless it surrounds
+   another candidate (the ground around the object; :func:`choose_subject`).  On views that show a
+   side of the object the prompt does not, the re-rank has nothing to match and picks by noise, and where
+   it has, it prefers the one face that matches over the whole object (measured in docs/benchmarks.md,
+   "Choosing the object among the proposals"); the pose task keeps the paper's re-rank.
 
 ``mode="whole-image"`` skips detection entirely: the prompt is matched against the whole target (the
 paper's "LoFTR" baseline row); the returned box is the extent of the matched target keypoints.
@@ -75,6 +81,58 @@ SIGMA: dict[str, float] = {
     "sift": 0.3,
 }
 MODES = ("full", "global-only", "whole-image")
+SELECT = ("rerank", "subject")
+
+
+def subject_score(mask: np.ndarray, eps: float = 0.05) -> float:
+    """How much a proposal looks like the subject of a photo taken of it: its area (a fraction of the image)
+    over the distance of its centroid from the image centre (in image widths / heights) plus ``eps``.
+
+    Photos of one object (the reconstruction's input) frame it large and near the centre; a face of the
+    object is smaller than the whole, a distractor or the ground is off-centre.  Used by
+    ``DetectConfig.select="subject"`` among the ``top_k`` proposals of the global retrieval (through
+    :func:`choose_subject`).
+    """
+    m = np.asarray(mask, bool)
+    h, w = m.shape
+    ys, xs = np.nonzero(m)
+    if len(xs) == 0:
+        return 0.0
+    d = float(np.hypot((xs.mean() + 0.5) / w - 0.5, (ys.mean() + 0.5) / h - 0.5))
+    return float(len(xs)) / float(h * w) / (d + float(eps))
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with its holes (background regions not connected to the image border) filled."""
+    m = np.asarray(mask, bool)
+    n, lab = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    hole = ~m & ~np.isin(lab, border)
+    return m | hole
+
+
+def choose_subject(masks: list[np.ndarray], eps: float = 0.05) -> tuple[int, list[float], list[bool]]:
+    """The subject among candidate masks (the retrieval's top K): the best :func:`subject_score` among the
+    candidates that do not *surround* another one.  A mask surrounds another when that one lies in its
+    holes (>= 90 % of it inside the filled mask, <= 10 % on the mask itself): the ground or table around
+    the object, large and centred, is the object's background, not the object.  Returns (index into
+    ``masks``, every candidate's score, every candidate's "surrounds another" flag)."""
+    scores = [subject_score(m, eps) for m in masks]
+    areas = [float(np.asarray(m, bool).sum()) for m in masks]
+    surrounds = [False] * len(masks)
+    for a, ma in enumerate(masks):
+        filled = None
+        for b, mb in enumerate(masks):
+            if a == b or areas[b] == 0 or areas[b] >= areas[a]:
+                continue
+            if float((mb & ma).sum()) > 0.1 * areas[b]:
+                continue
+            filled = _fill_holes(ma) if filled is None else filled
+            if float((mb & filled).sum()) >= 0.9 * areas[b]:
+                surrounds[a] = True
+                break
+    eligible = [i for i in range(len(masks)) if not surrounds[i]] or list(range(len(masks)))
+    return max(eligible, key=lambda i: scores[i]), scores, surrounds
 
 
 class DetectionError(ValueError):
@@ -90,6 +148,11 @@ class DetectConfig:
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
     top_k: int = 3  # proposals re-ranked by matching (paper: 3; the pose task uses 5, see PoseConfig)
+    # how the winner is chosen among the top_k: "rerank" (the paper: matching against the prompt) |
+    # "subject" (photos taken of the object: the largest, most central of the top_k; no matching; the
+    # reconstruction's default, measured in docs/benchmarks.md, "Choosing the object among the proposals")
+    select: str = "rerank"
+    subject_eps: float = 0.05  # "subject" score = area / (centroid's distance from the centre + this)
     criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "inliers" | "auto" = CRITERION[matcher]
     verify_error_px: float = 2.0  # fundamental-matrix inlier threshold of the "inliers" criterion (crop pixels)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
@@ -112,6 +175,19 @@ class DetectConfig:
     refine_mask: bool = True  # grow the winner's mask with SAM prompted at its confident matches
     refine_max_growth: float = 4.0  # a refined mask may be at most this many times the winner's area
 
+    def check(self) -> None:
+        """Raise ValueError (one line) for values no detector can use."""
+        if self.mode not in MODES:
+            raise ValueError(f"unknown detect mode {self.mode!r}; choose one of {', '.join(MODES)}")
+        if self.proposals not in ("guided", "grid"):
+            raise ValueError(f"unknown proposals {self.proposals!r}; choose guided or grid")
+        if self.select not in SELECT:
+            raise ValueError(f"unknown select {self.select!r}; choose one of {', '.join(SELECT)}")
+        if not self.top_k >= 1:
+            raise ValueError(f"top_k must be at least 1, got {self.top_k}")
+        if not self.subject_eps > 0:
+            raise ValueError(f"subject_eps must be positive, got {self.subject_eps}")
+
 
 @dataclass
 class Detection:
@@ -121,7 +197,9 @@ class Detection:
     the target crop around it (with its K) and ``prompt_crop`` the resized prompt (with its K when the
     prompt's K was given); ``matches`` are prompt-crop <-> target-crop matches of the winner (each in its
     crop's pixels).  ``proposals`` holds, per proposal, ``box``, ``score`` (segmenter), ``global`` (cosine)
-    and ``criterion`` (None when not re-ranked); ``chosen`` indexes it (-1: none).  ``status`` is "ok" or
+    and ``criterion`` (None when not re-ranked; ``subject`` with ``select="subject"``); ``chosen`` indexes it
+    (-1: none); ``score`` is the winner's criterion (its global cosine with ``select="subject"`` or
+    ``mode="global-only"``).  ``status`` is "ok" or
     "failed" with a ``reason``; ``seconds`` per stage.  ``candidates`` maps each re-ranked (or, for
     global-only, the chosen) proposal index to its (crop, matches), for diagnostics and ablations.
     """
@@ -241,10 +319,7 @@ class Detector:
     def __init__(self, models: Any, config: DetectConfig | None = None):
         self.models = models
         self.config = config or DetectConfig()
-        if self.config.mode not in MODES:
-            raise ValueError(f"unknown detect mode {self.config.mode!r}; choose one of {', '.join(MODES)}")
-        if self.config.proposals not in ("guided", "grid"):
-            raise ValueError(f"unknown proposals {self.config.proposals!r}; choose guided or grid")
+        self.config.check()
 
     @property
     def sigma(self) -> float:
@@ -433,13 +508,15 @@ class Detector:
     # ------------------------------------------------------------------------------------------ main
     def detect(self, prompt_image: np.ndarray, prompt_mask: np.ndarray | None, target_image: np.ndarray,
                K_prompt: np.ndarray | None = None, K_target: np.ndarray | None = None,
-               prompt: Crop | None = None) -> Detection:
+               prompt: Crop | None = None, matches: bool = True) -> Detection:
         """Find the prompted object in ``target_image``.
 
         ``prompt_image`` (H, W, 3) uint8 RGB: a tight view of the object; ``prompt_mask``: its (H, W) bool
         object mask or None (then segmented, see ``DetectConfig.prompt_mask``).  ``K_prompt`` /
         ``K_target``: 3x3 intrinsics (COLMAP convention), carried to the crops (may be None).  ``prompt``:
-        an already prepared prompt (:meth:`prepare_prompt`), reused across targets.
+        an already prepared prompt (:meth:`prepare_prompt`), reused across targets.  ``matches=False``:
+        with ``select="subject"`` the winner is not matched to the prompt (``Detection.matches`` is None;
+        the reconstruction matches the views itself).
         """
         cfg = self.config
         seconds: dict[str, float] = {}
@@ -492,7 +569,20 @@ class Detector:
         t0 = time.perf_counter()
         sig = self.sigma
         cands: dict[int, tuple[Crop, Matches]] = {}
-        if cfg.mode == "global-only":
+        if cfg.mode == "full" and cfg.select == "subject":
+            top = [int(i) for i in order[: max(1, cfg.top_k)]]
+            k, subj, surrounds = choose_subject([props[i].mask for i in top], cfg.subject_eps)
+            for i, sc, sr in zip(top, subj, surrounds):
+                rows[i]["subject"] = sc
+                rows[i]["surrounds"] = sr
+            best = top[k]
+            best_crit = float(glob[best])
+            best_m = None
+            if matches:  # the pose task needs the winner's matches; the reconstruction matches views itself
+                best_m = self._match(prompt, crop(best).image, crop(best).mask)
+                cands[best] = (crop(best), best_m)
+                rows[best]["num_matches"] = len(best_m)
+        elif cfg.mode == "global-only":
             best = int(order[0])
             best_m = self._match(prompt, crop(best).image, crop(best).mask)
             cands[best] = (crop(best), best_m)
@@ -509,9 +599,9 @@ class Detector:
                 rows[i]["num_matches"] = len(m)
                 if crit > best_crit:
                     best, best_crit, best_m = i, crit, m
-        seconds["rerank"] = time.perf_counter() - t0
+        seconds["select" if cfg.select == "subject" and cfg.mode == "full" else "rerank"] = time.perf_counter() - t0
         box, mask, wcrop = props[best].box.copy(), props[best].mask, crop(best)
-        if cfg.refine_mask and best_m is not None:
+        if cfg.refine_mask and best_m is not None and cfg.select == "rerank":
             t0 = time.perf_counter()
             ref = self._refine(prompt, target_image, K_target, props[best], wcrop, best_m, sig)
             if ref is not None:
@@ -522,7 +612,7 @@ class Detector:
         seconds["total"] = time.perf_counter() - t_all
         det = Detection("ok", "", box=box, mask=mask, crop=wcrop, prompt_crop=prompt, matches=best_m,
                         proposals=rows, chosen=best, score=best_crit, seconds=seconds, candidates=cands)
-        if cfg.mode == "full" and best_crit < cfg.min_criterion:
+        if cfg.mode == "full" and cfg.select == "rerank" and best_crit < cfg.min_criterion:
             det.status = "failed"
             det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "
                           f"< {cfg.min_criterion:g}")

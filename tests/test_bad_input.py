@@ -251,7 +251,7 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
         def prepare_prompt(self, img, K, mask):
             return SimpleNamespace(mask=np.ones(img.shape[:2], bool))
 
-        def detect(self, prompt_img, prompt_mask, image, K_prompt=None, K_target=None, prompt=None):
+        def detect(self, prompt_img, prompt_mask, image, K_prompt=None, K_target=None, prompt=None, matches=True):
             seen.append((image.shape[:2], np.asarray(K_target).copy()))
             return SimpleNamespace(ok=True, mask=image.min(axis=2) == 255, score=1.0, reason="")
 

@@ -129,3 +129,148 @@ def test_detector_all_views(scene, models):
     results, _ = _detect(models, scene, range(SCENE_VIEWS))
     ious = [_box_iou(det.box, e["box"]) if det.ok else 0.0 for e, det in results]
     assert np.mean(np.array(ious) > 0.5) >= 0.9, ious
+
+
+# ---------------------------------------------------------------------------------- the subject prior
+def _disc(shape, centre, radius):
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    return (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius ** 2
+
+
+def test_subject_score_prefers_the_whole_central_object():
+    from popesfm.detect import subject_score
+
+    shape = (240, 320)
+    whole = _disc(shape, (160, 120), 60)  # the object, in the middle of the photo
+    face = whole & (np.mgrid[:240, :320][1] < 160)  # one half of it
+    ground = np.zeros(shape, bool)
+    ground[150:, :] = True  # larger than the object, but off-centre
+    distractor = _disc(shape, (40, 40), 35)
+    scores = {k: subject_score(m) for k, m in
+              {"whole": whole, "face": face, "ground": ground, "distractor": distractor}.items()}
+    assert max(scores, key=scores.get) == "whole", scores
+    assert subject_score(np.zeros(shape, bool)) == 0.0
+
+
+class _StubSegmenter:
+    def __init__(self, proposals):
+        self.proposals = proposals
+
+    def set_image(self, image):
+        pass
+
+    def propose(self, image, points=None):
+        return list(self.proposals)
+
+
+class _StubDescriptor:
+    """Cosine with the prompt set per proposal: ``sims`` in proposal order."""
+
+    def __init__(self, sims):
+        self.sims = sims
+
+    def embed(self, images, masks=None):
+        return np.array([[1.0, 0.0]] * len(images), np.float32)
+
+    def embed_regions(self, image, masks, boxes):
+        return np.array([[s, np.sqrt(max(0.0, 1 - s * s))] for s in self.sims], np.float32)
+
+
+class _CountingMatcher:
+    name = "xfeat"
+
+    def __init__(self):
+        self.calls = 0
+
+    def match(self, a, b, ma=None, mb=None):
+        from popesfm.types import Matches
+
+        self.calls += 1
+        pts = np.array([[10.0, 10.0], [20.0, 30.0], [40.0, 15.0]])
+        return Matches(pts, pts, np.ones(3))
+
+
+def test_subject_selection_picks_among_the_retrievals_top_k_without_matching():
+    from types import SimpleNamespace
+
+    from popesfm.crop import mask_box
+    from popesfm.types import Proposal
+
+    shape = (240, 320)
+    whole = _disc(shape, (160, 120), 60)
+    face = whole & (np.mgrid[:240, :320][1] < 160)
+    ground = np.zeros(shape, bool)
+    ground[150:, :] = True
+    big_unlike = _disc(shape, (160, 120), 100)  # most "subject-like", but the retrieval ranks it last
+    masks = [face, ground, whole, big_unlike]
+    props = [Proposal(mask=m, box=mask_box(m), score=0.9) for m in masks]
+    matcher = _CountingMatcher()
+    models = SimpleNamespace(segmenter=_StubSegmenter(props), descriptor=_StubDescriptor([0.9, 0.85, 0.8, 0.1]),
+                             matcher=matcher)
+    rng = np.random.default_rng(0)
+    prompt = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
+    target = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
+    det = Detector(models, DetectConfig(select="subject", proposals="grid"))
+    pc = det.prepare_prompt(prompt, None, np.ones((100, 100), bool))
+    res = det.detect(prompt, None, target, prompt=pc, matches=False)
+    assert res.ok and res.chosen == 2, [p.get("subject") for p in res.proposals]  # the whole object, not the face
+    assert res.matches is None and matcher.calls == 0
+    assert res.proposals[3].get("subject") is None  # outside the top 3: never considered
+    assert res.score == pytest.approx(0.8, abs=1e-5)  # its global cosine
+    # the pose task asks for the winner's matches: one matching call, no re-rank
+    res = det.detect(prompt, None, target, prompt=pc)
+    assert res.chosen == 2 and matcher.calls == 1 and len(res.matches) == 3
+    # the paper's re-rank matches each of the top 3
+    matcher.calls = 0
+    Detector(models, DetectConfig(select="rerank", proposals="grid", refine_mask=False)).detect(
+        prompt, None, target, prompt=pc)
+    assert matcher.calls == 3
+
+
+def test_bad_select_is_a_one_line_error():
+    from popesfm.config import apply_overrides
+    from popesfm.sfm.mapper import ReconstructConfig
+
+    cfg = ReconstructConfig()
+    assert cfg.detect.select == "subject"  # the reconstruction's default (photos of the object)
+    with pytest.raises(ValueError, match="unknown select 'best'"):
+        apply_overrides(cfg, ["detect.select=best"])
+    with pytest.raises(ValueError):
+        Detector(object(), DetectConfig(select="nope"))
+
+
+def test_the_ground_around_the_object_is_not_the_subject():
+    from popesfm.detect import choose_subject
+
+    shape = (240, 320)
+    obj = _disc(shape, (170, 130), 40)
+    ground = ~_disc(shape, (170, 130), 44)  # everything but the object (and a rim): large and centred
+    ground[:20] = False  # the sky: the ground does not reach the top border
+    k, scores, surrounds = choose_subject([ground, obj])
+    assert scores[0] > scores[1]  # by area and centrality alone the ground would win
+    assert surrounds == [True, False] and k == 1
+    # two objects side by side: neither surrounds the other
+    a, b = _disc(shape, (100, 120), 50), _disc(shape, (230, 120), 30)
+    k, _, surrounds = choose_subject([b, a])
+    assert surrounds == [False, False] and k == 1
+
+
+@pytest.mark.slow
+def test_subject_choice_finds_the_object_in_every_view(scene):
+    """The reconstruction's detector (its models, ``select="subject"``) on the 12 views the re-rank gets 9 of:
+    the chosen box overlaps the GT box (IoU > 0.5) in >= 90 % of them (12 of 12 on 2026-12-17)."""
+    from popesfm.io import load_image
+    from popesfm.pose import load_models
+    from popesfm.sfm.mapper import ReconstructConfig
+
+    cfg = ReconstructConfig()
+    cfg.models.device = "cpu"
+    det = Detector(load_models(cfg.models), cfg.detect)
+    prompt = load_image(scene["prompt"]["path"])
+    pc = det.prepare_prompt(prompt, scene["prompt"]["K"], None)
+    ious = []
+    for e in scene["images"]:
+        d = det.detect(prompt, None, load_image(e["path"]), scene["prompt"]["K"], e["K"], prompt=pc, matches=False)
+        assert d.ok and d.matches is None and "rerank" not in d.seconds
+        ious.append(_box_iou(d.box, e["box"]))
+    assert np.mean(np.array(ious) > 0.5) >= 0.9, np.round(ious, 2)

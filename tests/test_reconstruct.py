@@ -163,11 +163,11 @@ def test_default_models_with_detection(scene, tmp_path):
     entry = next(v for v in res.report["views"] if v["name"] == "999.png")
     assert ev["registered"] - (entry["status"] == "registered") >= len(gt["images"]) - 1
     assert entry["status"] == "registered" or entry["reason"]
-    # The detector's masks here cover one face of the object (IoU 0.25-0.44 with the GT masks), which bounds
-    # the accuracy: 1.5 deg median with the old matcher settings, 2.6-2.8 with the keypoints spent inside the
-    # mask (better on the demo and 40-view scenes: docs/benchmarks.md, "Speed of the reconstruction"); a wrong
-    # model is off by tens of degrees.
-    assert ev["rot_err_aligned_median"] < 3.5 and ev["rot_err_aligned_max"] < 6.0
+    # With the paper's re-rank the detector's masks here covered one face of the object (IoU 0.25-0.44 with
+    # the GT masks) and the model was off by 2.6-2.8 deg (median); the subject choice gives whole-object
+    # masks in 9 of 10 views (IoU 0.83-0.99) and 0.21 deg median, 0.35 max on 2026-12-17
+    # (docs/benchmarks.md, "Choosing the object among the proposals"); a wrong model is off by tens of degrees.
+    assert ev["rot_err_aligned_median"] < 1.0 and ev["rot_err_aligned_max"] < 2.0
 
 
 def _scene_pixels(img: np.ndarray) -> int:

@@ -124,7 +124,9 @@ class ReconstructConfig:
         if self.detect is None:
             from ..detect import DetectConfig
 
-            self.detect = DetectConfig()
+            # photos of the object: the subject prior picks among the retrieval's top 3 instead of the
+            # paper's re-rank (docs/benchmarks.md, "Choosing the object among the proposals")
+            self.detect = DetectConfig(select="subject")
         if self.bundle is None:
             from ..geometry.bundle import BundleConfig
 
@@ -486,7 +488,7 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
         else:
             small, K_small, scale = _downscaled(image, v.K, run.cfg.mapper.max_image_side)
             det = run.model("detector").detect(prompt_img, prompt_mask, small, K_prompt=prompt.K, K_target=K_small,
-                                               prompt=prompt_crop)
+                                               prompt=prompt_crop, matches=False)
             del small
             score = float(getattr(det, "score", 0.0))
             if det.ok:
