@@ -6,9 +6,12 @@ the same proposals are scored by the other rules, so every rule sees identical p
 
 * ``rerank``: the paper's re-rank (the reconstruction's default before 2026-12-17);
 * ``global``: the top 1 of the global retrieval (the paper's global-only ablation);
-* ``subject``: among the top 3 of the retrieval, the largest area per distance of the centroid from the
-  image centre, a mask that surrounds another candidate excluded (``popesfm.detect.choose_subject``;
-  ``select="subject"``, the reconstruction's default);
+* ``subject``: the reconstruction's detector (``select="subject"``, run a second time on the view: the
+  proposals are recomputed, the table says in how many views they differ): among the top 3 of the
+  retrieval plus SAM's mask for their union box (when it resembles the prompt at least as much), the
+  largest area per distance of the centroid from the image centre, a mask that surrounds another
+  candidate excluded (``popesfm.detect.choose_subject``); ``subject without union``: the same on the
+  top 3 alone;
 * ``largest`` / ``central``: the largest / the most central of the top 3 (the two halves of ``subject``);
 * ``best proposal``: the proposal closest to the GT mask (an upper bound: what any rule could reach).
 
@@ -35,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from datasets import SHARED, prepare_dtu, prepare_lego, prepare_synthetic  # noqa: E402
 
-RULES = ("rerank", "global", "subject", "largest", "central", "best proposal")
+RULES = ("rerank", "global", "subject", "subject without union", "largest", "central", "best proposal")
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -60,6 +63,7 @@ def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarr
             return self.last
 
     det = _Keeping(models, DetectConfig(select="rerank", top_k=top_k))
+    subject = _Keeping(models, DetectConfig(select="subject", top_k=top_k))  # the reconstruction's detector
     p_img, p_alpha = load_image(prompt, with_alpha=True)
     p_mask = p_alpha
     if p_mask is None and (masks / "prompt.png").is_file():
@@ -76,19 +80,25 @@ def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarr
             continue
         glob = np.array([r["global"] for r in d.proposals])
         top = [int(i) for i in np.argsort(-glob)[:top_k]]
+        ds = subject.detect(p_img, p_mask, img, K_prompt=prompt_K, K_target=K, prompt=pc, matches=False)
+        same = len(subject.last) == len(props) and all(np.array_equal(a.mask, b.mask)
+                                                         for a, b in zip(subject.last, props))
         pick = {
             "global": top[0],
-            "subject": top[choose_subject([props[i].mask for i in top])[0]],
+            "subject without union": top[choose_subject([props[i].mask for i in top])[0]],
             "largest": max(top, key=lambda i: float(props[i].mask.sum())),
             "central": min(top, key=lambda i: _centre_distance(props[i].mask)),
         }
         row = {"name": f.name, "rerank": _iou(d.mask, gt) if d.mask is not None else 0.0,
-               "rerank_criterion": float(d.score)}
+               "rerank_criterion": float(d.score), "subject": _iou(ds.mask, gt) if ds.mask is not None else 0.0,
+               "union_chosen": bool(ds.ok and "union_of" in ds.proposals[ds.chosen]), "same_proposals": same}
         row.update({r: _iou(props[i].mask, gt) for r, i in pick.items()})
         row["best proposal"] = max(_iou(p.mask, gt) for p in props)
         views.append(row)
         print(f"  {name} {f.name}: " + " ".join(f"{r} {row[r]:.2f}" for r in RULES), flush=True)
-    return {"set": name, "views": views, "rerank_seconds_per_view": rerank_s / max(len(views), 1)}
+    return {"set": name, "views": views, "rerank_seconds_per_view": rerank_s / max(len(views), 1),
+            "union_chosen": sum(v.get("union_chosen", False) for v in views),
+            "different_proposals": sum(not v.get("same_proposals", True) for v in views)}
 
 
 def main(argv=None) -> int:
@@ -133,7 +143,10 @@ def main(argv=None) -> int:
             cells.append(f"{k}/{len(v)} ({np.mean([x[r] for x in v]):.2f})")
         lines.append(f"| {res['set']} | {len(v)} | " + " | ".join(cells) + f" | {res['rerank_seconds_per_view']:.2f} |")
     lines.append(f"| **all** | {n_all} | " + " | ".join(f"**{tot[r]}/{n_all}**" for r in RULES) + " | |")
-    table = "\n".join(lines) + f"\n\n(cells: views right, mean IoU in brackets; {time.time() - t0:.0f} s)\n"
+    diff = sum(r["different_proposals"] for r in results)
+    table = "\n".join(lines) + (f"\n\n(cells: views right, mean IoU in brackets; the union candidate chosen in "
+                               f"{sum(r['union_chosen'] for r in results)} views; the subject detector's own run "
+                               f"proposed differently from the re-rank's in {diff} views; {time.time() - t0:.0f} s)\n")
     print(table)
     if args.out:
         Path(args.out).write_text(table)

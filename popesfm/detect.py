@@ -24,7 +24,9 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    retrieval, the paper's ablation row).  ``select="subject"`` (the reconstruction's default) replaces
    the re-rank by a prior of photos taken of one object: among the top-K, the proposal with the largest
    area per distance of its centroid from the image centre (:func:`subject_score`), unless it surrounds
-   another candidate (the ground around the object; :func:`choose_subject`).  On views that show a
+   another candidate (the ground around the object; :func:`choose_subject`); SAM's mask for the box around
+   the top-K joins the candidates when it resembles the prompt at least as much as that pick
+   (``subject_union``: an object made of parts that SAM proposes one by one).  On views that show a
    side of the object the prompt does not, the re-rank has nothing to match and picks by noise, and where
    it has, it prefers the one face that matches over the whole object (measured in docs/benchmarks.md,
    "Choosing the object among the proposals"); the pose task keeps the paper's re-rank.
@@ -153,6 +155,9 @@ class DetectConfig:
     # reconstruction's default, measured in docs/benchmarks.md, "Choosing the object among the proposals")
     select: str = "rerank"
     subject_eps: float = 0.05  # "subject" score = area / (centroid's distance from the centre + this)
+    # "subject": SAM prompted with the box around the top_k is one more candidate (an object made of parts,
+    # each proposed alone), taken only when it resembles the prompt at least as much as the subject pick
+    subject_union: bool = True
     criterion: str = "auto"  # "fraction" (paper) | "count" | "sum" | "inliers" | "auto" = CRITERION[matcher]
     verify_error_px: float = 2.0  # fundamental-matrix inlier threshold of the "inliers" criterion (crop pixels)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
@@ -197,7 +202,8 @@ class Detection:
     the target crop around it (with its K) and ``prompt_crop`` the resized prompt (with its K when the
     prompt's K was given); ``matches`` are prompt-crop <-> target-crop matches of the winner (each in its
     crop's pixels).  ``proposals`` holds, per proposal, ``box``, ``score`` (segmenter), ``global`` (cosine)
-    and ``criterion`` (None when not re-ranked; ``subject`` with ``select="subject"``); ``chosen`` indexes it
+    and ``criterion`` (None when not re-ranked; ``subject`` and ``surrounds`` with ``select="subject"``,
+    whose union candidate, when it was a candidate, is the last entry with ``union_of``); ``chosen`` indexes it
     (-1: none); ``score`` is the winner's criterion (its global cosine with ``select="subject"`` or
     ``mode="global-only"``).  ``status`` is "ok" or
     "failed" with a ``reason``; ``seconds`` per stage.  ``candidates`` maps each re-ranked (or, for
@@ -505,6 +511,17 @@ class Detector:
             return None
         return new.box.copy(), new.mask, c, m2, crit
 
+    def _union_candidate(self, target: np.ndarray, cands: list[Proposal], q: np.ndarray):
+        """SAM's mask for the box around ``cands`` and its global cosine with the prompt embedding ``q``, or
+        None when SAM returns nothing (``DetectConfig.subject_union``)."""
+        boxes = np.array([c.box for c in cands], np.float64)
+        box = np.array([boxes[:, 0].min(), boxes[:, 1].min(), boxes[:, 2].max(), boxes[:, 3].max()])
+        prop = self.models.segmenter.segment(target, box=box, multimask=False)
+        if not prop.mask.any():
+            return None
+        g = float(np.asarray(self.models.descriptor.embed_regions(target, [prop.mask], [prop.box]), np.float32)[0] @ q)
+        return prop, g
+
     # ------------------------------------------------------------------------------------------ main
     def detect(self, prompt_image: np.ndarray, prompt_mask: np.ndarray | None, target_image: np.ndarray,
                K_prompt: np.ndarray | None = None, K_target: np.ndarray | None = None,
@@ -572,6 +589,16 @@ class Detector:
         if cfg.mode == "full" and cfg.select == "subject":
             top = [int(i) for i in order[: max(1, cfg.top_k)]]
             k, subj, surrounds = choose_subject([props[i].mask for i in top], cfg.subject_eps)
+            if cfg.subject_union and len(top) > 1:
+                union = self._union_candidate(target_image, [props[i] for i in top], q)
+                if union is not None and union[1] >= glob[top[k]]:
+                    k2, subj2, sur2 = choose_subject([props[i].mask for i in top] + [union[0].mask], cfg.subject_eps)
+                    props.append(union[0])
+                    rows.append({"box": [float(v) for v in union[0].box], "score": float(union[0].score),
+                                 "global": float(union[1]), "criterion": None, "num_matches": None,
+                                 "union_of": top})
+                    glob = np.append(glob, np.float32(union[1]))
+                    top, k, subj, surrounds = top + [len(props) - 1], k2, subj2, sur2
             for i, sc, sr in zip(top, subj, surrounds):
                 rows[i]["subject"] = sc
                 rows[i]["surrounds"] = sr

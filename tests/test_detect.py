@@ -153,8 +153,11 @@ def test_subject_score_prefers_the_whole_central_object():
 
 
 class _StubSegmenter:
-    def __init__(self, proposals):
-        self.proposals = proposals
+    """``propose`` returns the given proposals; ``segment`` (the box prompt of the union candidate) returns
+    ``union`` (None: an empty mask)."""
+
+    def __init__(self, proposals, union=None):
+        self.proposals, self.union, self.boxes = proposals, union, []
 
     def set_image(self, image):
         pass
@@ -162,18 +165,30 @@ class _StubSegmenter:
     def propose(self, image, points=None):
         return list(self.proposals)
 
+    def segment(self, image, points=None, labels=None, box=None, multimask=True):
+        from popesfm.crop import mask_box
+        from popesfm.types import Proposal
+
+        self.boxes.append(np.asarray(box, float))
+        m = self.union if self.union is not None else np.zeros(image.shape[:2], bool)
+        return Proposal(mask=m, box=mask_box(m) if m.any() else np.zeros(4), score=0.9)
+
 
 class _StubDescriptor:
-    """Cosine with the prompt set per proposal: ``sims`` in proposal order."""
+    """Cosine with the prompt per region: ``sims`` maps masks (compared by value) to it."""
 
     def __init__(self, sims):
-        self.sims = sims
+        self.sims = sims  # [(mask, cosine)]
 
     def embed(self, images, masks=None):
         return np.array([[1.0, 0.0]] * len(images), np.float32)
 
     def embed_regions(self, image, masks, boxes):
-        return np.array([[s, np.sqrt(max(0.0, 1 - s * s))] for s in self.sims], np.float32)
+        out = []
+        for m in masks:
+            s = next(c for ref, c in self.sims if np.array_equal(ref, m))
+            out.append([s, np.sqrt(max(0.0, 1 - s * s))])
+        return np.array(out, np.float32)
 
 
 class _CountingMatcher:
@@ -205,8 +220,8 @@ def test_subject_selection_picks_among_the_retrievals_top_k_without_matching():
     masks = [face, ground, whole, big_unlike]
     props = [Proposal(mask=m, box=mask_box(m), score=0.9) for m in masks]
     matcher = _CountingMatcher()
-    models = SimpleNamespace(segmenter=_StubSegmenter(props), descriptor=_StubDescriptor([0.9, 0.85, 0.8, 0.1]),
-                             matcher=matcher)
+    models = SimpleNamespace(segmenter=_StubSegmenter(props),
+                             descriptor=_StubDescriptor(list(zip(masks, [0.9, 0.85, 0.8, 0.1]))), matcher=matcher)
     rng = np.random.default_rng(0)
     prompt = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
     target = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
@@ -274,3 +289,44 @@ def test_subject_choice_finds_the_object_in_every_view(scene):
         assert d.ok and d.matches is None and "rerank" not in d.seconds
         ious.append(_box_iou(d.box, e["box"]))
     assert np.mean(np.array(ious) > 0.5) >= 0.9, np.round(ious, 2)
+
+
+def test_an_object_of_parts_is_chosen_whole_when_it_resembles_the_prompt():
+    """``subject_union``: SAM's mask for the box around the top 3 joins the candidates only when it looks at
+    least as much like the prompt as the subject pick does."""
+    from types import SimpleNamespace
+
+    from popesfm.crop import mask_box
+    from popesfm.types import Proposal
+
+    shape = (240, 320)
+    yy, xx = np.mgrid[:240, :320]
+    part_a = (abs(xx - 130) < 30) & (abs(yy - 120) < 50)  # an object made of two parts side by side
+    part_b = (abs(xx - 195) < 30) & (abs(yy - 120) < 50)
+    whole = (abs(xx - 162) < 64) & (abs(yy - 120) < 52)
+    far = _disc(shape, (290, 30), 20)
+    masks = [part_a, part_b, far]
+    props = [Proposal(mask=m, box=mask_box(m), score=0.9) for m in masks]
+    rng = np.random.default_rng(0)
+    prompt = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
+    target = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
+    for union_sim, expect_whole in ((0.95, True), (0.5, False)):
+        seg = _StubSegmenter(props, union=whole)
+        models = SimpleNamespace(segmenter=seg, matcher=_CountingMatcher(), descriptor=_StubDescriptor(
+            list(zip(masks, [0.9, 0.88, 0.7])) + [(whole, union_sim)]))
+        det = Detector(models, DetectConfig(select="subject", proposals="grid"))
+        pc = det.prepare_prompt(prompt, None, np.ones((100, 100), bool))
+        res = det.detect(prompt, None, target, prompt=pc, matches=False)
+        # the box prompt spans the three candidates
+        assert np.allclose(seg.boxes[-1], [101, 10, 311, 170], atol=1), seg.boxes[-1]
+        if expect_whole:
+            assert res.chosen == 3 and np.array_equal(res.mask, whole) and res.proposals[3]["union_of"] == [0, 1, 2]
+            assert res.score == pytest.approx(0.95, abs=1e-5)
+        else:  # less prompt-like than the pick: not a candidate, not even listed
+            assert res.chosen in (0, 1) and len(res.proposals) == 3
+    # no union candidate when the config says so
+    seg = _StubSegmenter(props, union=whole)
+    models.segmenter = seg
+    Detector(models, DetectConfig(select="subject", proposals="grid", subject_union=False)).detect(
+        prompt, None, target, prompt=pc, matches=False)
+    assert seg.boxes == []
