@@ -13,7 +13,8 @@ the same proposals are scored by the other rules, so every rule sees identical p
   candidate excluded (``popesfm.detect.choose_subject``); ``subject without union``: the same on the
   top 3 alone;
 * ``largest`` / ``central``: the largest / the most central of the top 3 (the two halves of ``subject``);
-* ``best proposal``: the proposal closest to the GT mask (an upper bound: what any rule could reach).
+* ``best proposal``: the proposal closest to the GT mask (the best any rule could do among the proposals;
+  the union candidate of ``subject`` is not one of them).
 
 A view counts as right when the chosen mask's IoU with the GT object mask exceeds 0.5.  Sets: synthetic
 scenes (``popesfm.synthetic``, seeds ``--seeds``, ``--views`` views around the object), DTU scan24 /

@@ -662,7 +662,9 @@ def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_
     else:
         click.echo(f"status: failed: {res.reason}")
     if res.box is not None:
-        click.echo(f"box: {[round(float(v), 1) for v in res.box]}  (criterion {res.score:.3f})")
+        what = ("global cosine" if cfg.detect.mode == "global-only" or cfg.detect.select == "subject"
+                else "matches" if cfg.detect.mode == "whole-image" else "criterion")
+        click.echo(f"box: {[round(float(v), 1) for v in res.box]}  ({what} {res.score:.3f})")
     click.echo("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in res.seconds.items()))
     if not res.ok:
         sys.exit(EXIT_FAILURE)

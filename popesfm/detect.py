@@ -117,8 +117,12 @@ def choose_subject(masks: list[np.ndarray], eps: float = 0.05) -> tuple[int, lis
     """The subject among candidate masks (the retrieval's top K): the best :func:`subject_score` among the
     candidates that do not *surround* another one.  A mask surrounds another when that one lies in its
     holes (>= 90 % of it inside the filled mask, <= 10 % on the mask itself): the ground or table around
-    the object, large and centred, is the object's background, not the object.  Returns (index into
-    ``masks``, every candidate's score, every candidate's "surrounds another" flag)."""
+    the object, large and centred, is the object's background, not the object.  Not caught: a ground
+    whose gap around the object reaches the image border (the object's outline crosses the ground's, as
+    for an object standing up into the wall behind it); there the score alone decides.  Masks of any
+    dtype (non-zero = inside).  Returns (index into ``masks``, every candidate's score, every candidate's
+    "surrounds another" flag)."""
+    masks = [np.asarray(m, bool) for m in masks]
     scores = [subject_score(m, eps) for m in masks]
     areas = [float(np.asarray(m, bool).sum()) for m in masks]
     surrounds = [False] * len(masks)
@@ -149,7 +153,7 @@ class DetectConfig:
     crop_enlarge: float = 1.3  # proposal box enlargement before cropping (paper: 30 %)
     crop_size: int = 512  # crop side after resizing (paper: 512)
     prompt_size: int = 512  # the prompt is resized so that its longer side is this
-    top_k: int = 3  # proposals re-ranked by matching (paper: 3; the pose task uses 5, see PoseConfig)
+    top_k: int = 3  # candidates of the choice (re-ranked by matching, or the subject's; paper: 3; pose task: 5)
     # how the winner is chosen among the top_k: "rerank" (the paper: matching against the prompt) |
     # "subject" (photos taken of the object: the largest, most central of the top_k; no matching; the
     # reconstruction's default, measured in docs/benchmarks.md, "Choosing the object among the proposals")
@@ -162,7 +166,7 @@ class DetectConfig:
     verify_error_px: float = 2.0  # fundamental-matrix inlier threshold of the "inliers" criterion (crop pixels)
     sigma: float | None = None  # re-rank confidence threshold; None = SIGMA[matcher]
     criterion_min_matches: int = 20  # denominator floor of the "fraction" criterion
-    min_criterion: float = 0.0  # best criterion below this -> status "failed" (no proposal resembles the prompt)
+    min_criterion: float = 0.0  # best criterion below this -> status "failed" (re-rank only)
     # proposals
     proposals: str = "guided"  # "guided" (colour peaks + match clusters [+ features, grid]) | "grid" (automatic)
     guide_colour: bool = True  # point prompts at peaks of the prompt's colour-histogram back-projection
@@ -177,7 +181,7 @@ class DetectConfig:
     prompt_mask: str = "segment"  # "segment" (SAM, centre box prompt) | "full" (no mask)
     mask_matching: bool = True  # restrict re-rank / pose matches to the (dilated) masks
     mask_dilate: float = 0.04  # mask dilation, as a fraction of the crop side
-    refine_mask: bool = True  # grow the winner's mask with SAM prompted at its confident matches
+    refine_mask: bool = True  # grow the winner's mask with SAM prompted at its confident matches (re-rank only)
     refine_max_growth: float = 4.0  # a refined mask may be at most this many times the winner's area
 
     def check(self) -> None:
@@ -207,7 +211,8 @@ class Detection:
     (-1: none); ``score`` is the winner's criterion (its global cosine with ``select="subject"`` or
     ``mode="global-only"``).  ``status`` is "ok" or
     "failed" with a ``reason``; ``seconds`` per stage.  ``candidates`` maps each re-ranked (or, for
-    global-only, the chosen) proposal index to its (crop, matches), for diagnostics and ablations.
+    global-only and subject, the chosen; none with ``matches=False``) proposal index to its (crop, matches),
+    for diagnostics and ablations.
     """
 
     status: str

@@ -54,9 +54,9 @@ class PoseConfig:
 
     models: ModelConfig = field(default_factory=_default_models)
     # top-5 re-rank for the pose task: on LM-O (pipelines/lmo_detector.py) the inlier criterion picks the
-    # right crop in 0.65 of the pairs with 5 vs 0.56 with the paper's 3; the reconstruction keeps 3 (its
-    # `xfeat` fraction criterion is noise-level on views far from the prompt, where more candidates only
-    # add wrong winners: 2/10 views registered with 5 vs 9/10 with 3 on the test scene)
+    # right crop in 0.65 of the pairs with 5 vs 0.56 with the paper's 3; the reconstruction does not
+    # re-rank (it chooses the photo's subject among the top 3: docs/benchmarks.md, "Choosing the object
+    # among the proposals")
     detect: DetectConfig = field(default_factory=lambda: DetectConfig(top_k=5))
     twoview: TwoViewConfig = field(default_factory=lambda: TwoViewConfig(**POSE_TWOVIEW))
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
@@ -238,6 +238,9 @@ def pose_from_detection(det: Detection, K_prompt: np.ndarray, K_target: np.ndarr
     import copy
 
     if candidate is not None and candidate != det.chosen:
+        if candidate not in det.candidates:
+            raise ValueError(f"proposal {candidate} was not matched to the prompt (matched: "
+                             f"{sorted(det.candidates) or 'none'}); only re-ranked proposals have a pose")
         crop, m = det.candidates[candidate]
         det = copy.copy(det)
         det.crop, det.matches, det.chosen = crop, m, candidate
@@ -432,14 +435,20 @@ def save_visualisation(res: PoseResult, prompt: np.ndarray, target: np.ndarray, 
     written = []
     tgt = cv2.cvtColor(np.ascontiguousarray(target), cv2.COLOR_RGB2BGR)
     vis = tgt.copy()
-    order = sorted(range(len(res.proposals)), key=lambda i: -res.proposals[i]["global"])
+    # retrieval rank over the segmenter's proposals (the subject choice's union candidate is not one of them)
+    order = sorted((i for i in range(len(res.proposals)) if "union_of" not in res.proposals[i]),
+                   key=lambda i: -res.proposals[i]["global"])
+    order += [i for i in range(len(res.proposals)) if "union_of" in res.proposals[i]]
     for rank, i in enumerate(order):
         p = res.proposals[i]
         b = np.round(p["box"]).astype(int)
         chosen = res.box is not None and np.allclose(p["box"], res.box)
-        col = (0, 255, 0) if chosen else ((0, 200, 255) if p["criterion"] is not None else (180, 180, 180))
+        candidate = p["criterion"] is not None or "subject" in p
+        col = (0, 255, 0) if chosen else ((0, 200, 255) if candidate else (180, 180, 180))
         cv2.rectangle(vis, tuple(b[:2]), tuple(b[2:] - 1), col, 3 if chosen else 1)
-        label = f"#{rank + 1} g{p['global']:.2f}" + (f" c{p['criterion']:.2f}" if p["criterion"] is not None else "")
+        label = ("union" if "union_of" in p else f"#{rank + 1}") + f" g{p['global']:.2f}"
+        label += f" c{p['criterion']:.2f}" if p["criterion"] is not None else ""
+        label += f" s{p['subject']:.2f}" if "subject" in p else ""
         cv2.putText(vis, label, (int(b[0]), max(10, int(b[1]) - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, col, 1,
                     cv2.LINE_AA)
     path = out_dir / f"{stem}_proposals.png"

@@ -264,6 +264,8 @@ def test_the_ground_around_the_object_is_not_the_subject():
     k, scores, surrounds = choose_subject([ground, obj])
     assert scores[0] > scores[1]  # by area and centrality alone the ground would win
     assert surrounds == [True, False] and k == 1
+    k, _, surrounds = choose_subject([ground.astype(np.uint8) * 255, obj.astype(np.uint8)])  # any mask dtype
+    assert surrounds == [True, False] and k == 1
     # two objects side by side: neither surrounds the other
     a, b = _disc(shape, (100, 120), 50), _disc(shape, (230, 120), 30)
     k, _, surrounds = choose_subject([b, a])
@@ -310,23 +312,36 @@ def test_an_object_of_parts_is_chosen_whole_when_it_resembles_the_prompt():
     rng = np.random.default_rng(0)
     prompt = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
     target = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
-    for union_sim, expect_whole in ((0.95, True), (0.5, False)):
+    # part_b is the retrieval's top 1, part_a (more central) the subject pick: the union must resemble the
+    # prompt at least as much as the pick (0.85), not as the top 1 (0.9)
+    for union_sim, expect_whole in ((0.87, True), (0.5, False)):
         seg = _StubSegmenter(props, union=whole)
         models = SimpleNamespace(segmenter=seg, matcher=_CountingMatcher(), descriptor=_StubDescriptor(
-            list(zip(masks, [0.9, 0.88, 0.7])) + [(whole, union_sim)]))
+            list(zip(masks, [0.85, 0.9, 0.7])) + [(whole, union_sim)]))
         det = Detector(models, DetectConfig(select="subject", proposals="grid"))
         pc = det.prepare_prompt(prompt, None, np.ones((100, 100), bool))
         res = det.detect(prompt, None, target, prompt=pc, matches=False)
         # the box prompt spans the three candidates
         assert np.allclose(seg.boxes[-1], [101, 10, 311, 170], atol=1), seg.boxes[-1]
         if expect_whole:
-            assert res.chosen == 3 and np.array_equal(res.mask, whole) and res.proposals[3]["union_of"] == [0, 1, 2]
-            assert res.score == pytest.approx(0.95, abs=1e-5)
+            assert res.chosen == 3 and np.array_equal(res.mask, whole) and res.proposals[3]["union_of"] == [1, 0, 2]
+            assert res.score == pytest.approx(0.87, abs=1e-5)
         else:  # less prompt-like than the pick: not a candidate, not even listed
-            assert res.chosen in (0, 1) and len(res.proposals) == 3
+            assert res.chosen == 0 and len(res.proposals) == 3
     # no union candidate when the config says so
     seg = _StubSegmenter(props, union=whole)
     models.segmenter = seg
     Detector(models, DetectConfig(select="subject", proposals="grid", subject_union=False)).detect(
         prompt, None, target, prompt=pc, matches=False)
     assert seg.boxes == []
+
+
+def test_a_pose_from_a_proposal_that_was_not_matched_is_a_one_line_error():
+    from popesfm.detect import Detection
+    from popesfm.pose import pose_from_detection
+
+    det = Detection("ok", proposals=[{"box": [0, 0, 10, 10], "global": 0.9, "criterion": None},
+                                     {"box": [5, 5, 20, 20], "global": 0.8, "criterion": None, "subject": 1.0}],
+                    chosen=1)
+    with pytest.raises(ValueError, match="proposal 0 was not matched to the prompt"):
+        pose_from_detection(det, np.eye(3), np.eye(3), candidate=0)

@@ -3,7 +3,7 @@
 The loop, in the order it runs (each step a short function below)::
 
     views   = list + intrinsics priors                     (io)
-    detect  = per view: segment -> retrieve -> re-rank     (detect.Detector; or --masks)   [cached]
+    detect  = per view: segment -> retrieve -> subject     (detect.Detector; or --masks)   [cached]
     pairs   = prompt x every view  +  each view x its k most similar views                 (matching)
     match   = matcher on the object crops, back to full-image pixels                       [cached]
     db      = quantised keypoints + matches + verified two-view geometries                 (database)
