@@ -46,16 +46,10 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum()) / max(float((a | b).sum()), 1.0)
 
 
-def _centre_distance(mask: np.ndarray) -> float:
-    h, w = mask.shape
-    ys, xs = np.nonzero(mask)
-    return float(np.hypot((xs.mean() + 0.5) / w - 0.5, (ys.mean() + 0.5) / h - 0.5)) if len(xs) else 1.0
-
-
 def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarray | None,
                  prompt_K: np.ndarray | None, models, top_k: int = 3) -> dict:
     """Per view: the GT-mask IoU of each rule's choice (see the module docstring)."""
-    from popesfm.detect import DetectConfig, Detector, choose_subject
+    from popesfm.detect import DetectConfig, Detector, centre_distance, choose_subject
     from popesfm.io import load_image, load_mask
 
     class _Keeping(Detector):  # keeps the proposals of the last call for the other rules
@@ -88,7 +82,7 @@ def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarr
             "global": top[0],
             "subject without union": top[choose_subject([props[i].mask for i in top])[0]],
             "largest": max(top, key=lambda i: float(props[i].mask.sum())),
-            "central": min(top, key=lambda i: _centre_distance(props[i].mask)),
+            "central": min(top, key=lambda i: centre_distance(props[i].mask)),
         }
         row = {"name": f.name, "rerank": _iou(d.mask, gt) if d.mask is not None else 0.0,
                "rerank_criterion": float(d.score), "subject": _iou(ds.mask, gt) if ds.mask is not None else 0.0,

@@ -96,18 +96,25 @@ def subject_score(mask: np.ndarray, eps: float = 0.05) -> float:
     :func:`choose_subject`).
     """
     m = np.asarray(mask, bool)
+    if not m.any():
+        return 0.0
+    return float(m.mean()) / (centre_distance(m) + float(eps))
+
+
+def centre_distance(mask: np.ndarray) -> float:
+    """Distance of the mask's centroid from the image centre, in image widths / heights (1.0 if empty)."""
+    m = np.asarray(mask, bool)
     h, w = m.shape
     ys, xs = np.nonzero(m)
     if len(xs) == 0:
-        return 0.0
-    d = float(np.hypot((xs.mean() + 0.5) / w - 0.5, (ys.mean() + 0.5) / h - 0.5))
-    return float(len(xs)) / float(h * w) / (d + float(eps))
+        return 1.0
+    return float(np.hypot((xs.mean() + 0.5) / w - 0.5, (ys.mean() + 0.5) / h - 0.5))
 
 
 def _fill_holes(mask: np.ndarray) -> np.ndarray:
     """``mask`` with its holes (background regions not connected to the image border) filled."""
     m = np.asarray(mask, bool)
-    n, lab = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4)
+    _, lab = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4)
     border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
     hole = ~m & ~np.isin(lab, border)
     return m | hole
@@ -124,7 +131,7 @@ def choose_subject(masks: list[np.ndarray], eps: float = 0.05) -> tuple[int, lis
     "surrounds another" flag)."""
     masks = [np.asarray(m, bool) for m in masks]
     scores = [subject_score(m, eps) for m in masks]
-    areas = [float(np.asarray(m, bool).sum()) for m in masks]
+    areas = [float(m.sum()) for m in masks]
     surrounds = [False] * len(masks)
     for a, ma in enumerate(masks):
         filled = None
@@ -591,7 +598,8 @@ class Detector:
         t0 = time.perf_counter()
         sig = self.sigma
         cands: dict[int, tuple[Crop, Matches]] = {}
-        if cfg.mode == "full" and cfg.select == "subject":
+        subject = cfg.mode == "full" and cfg.select == "subject"
+        if subject:
             top = [int(i) for i in order[: max(1, cfg.top_k)]]
             k, subj, surrounds = choose_subject([props[i].mask for i in top], cfg.subject_eps)
             if cfg.subject_union and len(top) > 1:
@@ -631,9 +639,9 @@ class Detector:
                 rows[i]["num_matches"] = len(m)
                 if crit > best_crit:
                     best, best_crit, best_m = i, crit, m
-        seconds["select" if cfg.select == "subject" and cfg.mode == "full" else "rerank"] = time.perf_counter() - t0
+        seconds["select" if subject else "rerank"] = time.perf_counter() - t0
         box, mask, wcrop = props[best].box.copy(), props[best].mask, crop(best)
-        if cfg.refine_mask and best_m is not None and cfg.select == "rerank":
+        if cfg.refine_mask and best_m is not None and not subject:
             t0 = time.perf_counter()
             ref = self._refine(prompt, target_image, K_target, props[best], wcrop, best_m, sig)
             if ref is not None:
