@@ -1,6 +1,7 @@
 """Incremental reconstruction benchmark: popesfm vs pycolmap's own SIFT pipeline, same images, same run.
 
-For each object-centric set (synthetic, DTU scan24 / scan37 with masks, lego) it runs
+For each object-centric set (synthetic, DTU scan24 / scan37 with masks, lego; ``lego-ring``: lego views
+within 15-45 degrees of elevation, see ``datasets.prepare_lego``) it runs
 
 * ``popesfm``: ``reconstruct`` with the object masks given (``--masks``) and the true intrinsics,
   default matcher; ``popesfm-detector``: the same without masks (the product path: the detector finds the
@@ -145,8 +146,8 @@ def main(argv=None) -> int:
             s = prepare_synthetic(w, views=args.synthetic_views, seed=0)
         elif name.startswith("dtu"):
             s = prepare_dtu(w / "data", scan=int(name[3:]), views=args.views)
-        elif name == "lego":
-            s = prepare_lego(w / "data", views=args.views)
+        elif name in ("lego", "lego-ring"):
+            s = prepare_lego(w / "data", views=args.views, layout="ring" if name == "lego-ring" else "hemisphere")
         else:
             raise SystemExit(f"unknown set {name}")
         for m in args.methods.split(","):

@@ -100,7 +100,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2,3,4,5", help="synthetic scene seeds ('' = none)")
     ap.add_argument("--views", type=int, default=12, help="views per synthetic scene")
-    ap.add_argument("--sets", default="dtu24,dtu37,lego", help="real sets (dtu24, dtu37, lego; '' = none)")
+    ap.add_argument("--sets", default="dtu24,dtu37,lego", help="real sets (dtu24, dtu37, lego, lego-ring; '' = none)")
     ap.add_argument("--work", default="/tmp/bench_selection")
     ap.add_argument("--out", default=None, help="markdown table (a JSON file with every view beside it)")
     args = ap.parse_args(argv)
@@ -120,7 +120,8 @@ def main(argv=None) -> int:
         if not SHARED.is_dir():
             print(f"skipping {name}: {SHARED} is absent")
             continue
-        s = (prepare_dtu(work / name, scan=int(name[3:])) if name.startswith("dtu") else prepare_lego(work / name))
+        s = (prepare_dtu(work / name, scan=int(name[3:])) if name.startswith("dtu")
+             else prepare_lego(work / name, layout="ring" if name == "lego-ring" else "hemisphere"))
         results.append(evaluate_set(name, s.images, s.masks, s.prompt, s.K, s.prompt_K, models))
 
     head = ("| set | views | " + " | ".join(f"{r} IoU > 0.5" for r in RULES) + " | re-rank s / view |\n|---|---|"

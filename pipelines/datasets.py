@@ -126,7 +126,20 @@ def prepare_dtu(root: Path, scan: int = 24, views: int = 12) -> MultiViewSet:
                         {"prompt_view": p_idx, "views": picks})
 
 
-def prepare_lego(root: Path, views: int = 12) -> MultiViewSet:
+LEGO_RING_ELEVATION = (15.0, 45.0)  # degrees above the ground plane: a walk around the model
+
+
+def prepare_lego(root: Path, views: int = 12, layout: str = "hemisphere") -> MultiViewSet:
+    """NeRF-synthetic lego, ``views`` training renders and a prompt from another one.
+
+    ``layout="hemisphere"``: the renders lie at random on the upper hemisphere; the views are every
+    (100 / views)-th in azimuth order, whatever their elevation (7-86 degrees for 12 views), so some have
+    no other view within 45-57 degrees.  ``layout="ring"``: only renders between 15 and 45 degrees of
+    elevation (46 of the 100), the nearest to ``views`` azimuths evenly spaced: a photo walk around the
+    model, as DTU's arc and the synthetic orbits are.
+    """
+    if layout not in ("hemisphere", "ring"):
+        raise ValueError(f"layout must be 'hemisphere' or 'ring', not {layout!r}")
     src = SHARED / "lego"
     meta = json.loads((src / "transforms_train.json").read_text())
     frames = meta["frames"]
@@ -139,7 +152,16 @@ def prepare_lego(root: Path, views: int = 12) -> MultiViewSet:
     c2w = [np.asarray(fr["transform_matrix"], float) @ flip for fr in frames]
     az = np.array([np.arctan2(T[1, 3], T[0, 3]) for T in c2w])
     order = np.argsort(az)
-    picks = [int(order[int(round(i))]) for i in np.linspace(0, len(order) - 1, views, endpoint=False)]
+    if layout == "hemisphere":
+        picks = [int(order[int(round(i))]) for i in np.linspace(0, len(order) - 1, views, endpoint=False)]
+    else:
+        el = np.degrees([np.arcsin(T[2, 3] / np.linalg.norm(T[:3, 3])) for T in c2w])
+        band = [int(i) for i in order if LEGO_RING_ELEVATION[0] <= el[i] < LEGO_RING_ELEVATION[1]]
+        picks = []
+        for target in np.linspace(-np.pi, np.pi, views, endpoint=False):
+            free = [i for i in band if i not in picks]
+            picks.append(min(free, key=lambda i: abs(np.angle(np.exp(1j * (az[i] - target))))))
+        order = np.array(band)  # the prompt comes from the same band
     rest = [int(i) for i in order if int(i) not in picks]
     p_idx = rest[len(rest) // 3]
     gt = {}
@@ -161,4 +183,5 @@ def prepare_lego(root: Path, views: int = 12) -> MultiViewSet:
     rgb, a = read(p_idx)
     pK = _write_prompt(root, cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB), a, K)
     w2c = np.linalg.inv(c2w[p_idx])
-    return MultiViewSet("lego", root, K, pK, gt, (w2c[:3, :3], w2c[:3, 3]), {"prompt_view": p_idx, "views": picks})
+    name = "lego" if layout == "hemisphere" else "lego-ring"
+    return MultiViewSet(name, root, K, pK, gt, (w2c[:3, :3], w2c[:3, 3]), {"prompt_view": p_idx, "views": picks})

@@ -282,6 +282,41 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
     assert checked >= 5
 
 
+def test_confident_poses_are_registered_before_doubtful_ones():
+    """The main loop's order: a pose below the confident agreement is undone while later candidates are
+    tried; the best doubtful one is registered only when none is confident; nothing is lost."""
+    from popesfm.sfm.mapper import confident_first
+
+    def run(agreements, confident=0.975, max_deferred=8):
+        log = []
+
+        def attempt(c):
+            log.append(("try", c))
+            return agreements[c]
+
+        def undo(c):
+            log.append(("undo", c))
+
+        return confident_first(list(agreements), attempt, undo, confident, max_deferred), log
+
+    # a mirror-matched pose first in line (0.82) waits; the confident one after it is taken
+    (pick, deferred), log = run({"ghost": 0.82, "failed": None, "right": 1.0})
+    assert (pick, deferred) == ("right", False)
+    assert log == [("try", "ghost"), ("undo", "ghost"), ("try", "failed"), ("try", "right")]
+    # none confident (occluded views): the best agreement is registered after all, marked as deferred
+    (pick, deferred), log = run({"a": 0.80, "b": 0.93, "c": None})
+    assert (pick, deferred) == ("b", True)
+    assert log[-1] == ("try", "b") and ("undo", "b") in log
+    # at most max_deferred poses are put back per step; the later candidates are not tried
+    (pick, deferred), log = run({"a": 0.80, "b": 0.90, "c": 1.0}, max_deferred=2)
+    assert (pick, deferred) == ("b", True) and ("try", "c") not in log
+    # off (confident 0): the first pose that registers, as COLMAP's order; nothing registers: None
+    assert run({"a": None, "b": 0.6, "c": 1.0}, confident=0.0)[0] == ("b", False)
+    assert run({"a": None, "b": None})[0] == (None, False)
+    # an agreement that cannot be computed (no mask) does not hold a view back
+    assert run({"a": float("nan"), "b": 1.0})[0] == ("a", False)
+
+
 def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():
     """A crop of an off-centre object has its principal point outside the crop (and an upscaled crop a focal
     of many widths): pycolmap calls that camera bogus and its triangulator skips the image. The prompt is

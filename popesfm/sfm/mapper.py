@@ -89,6 +89,12 @@ class MapperConfig:
     # the retry pass, whose extra pairs are where mirror-symmetric wrong matches come in (docs/benchmarks.md).
     min_silhouette_agreement: float = 0.5
     retry_min_silhouette_agreement: float = 0.975
+    # Confident views first: in the main loop a pose that passes the loose veto but agrees less than
+    # confident_silhouette_agreement is put back while up to defer_candidates other candidates are tried;
+    # it is registered only when none of them is confident (occluded views still get in, later), so a
+    # chain of right registrations can reach a view before a mirror-matched pose of it does (0 = off).
+    confident_silhouette_agreement: float = 0.9
+    defer_candidates: int = 8
     # Before a veto, a mask that misses part of the object (SAM proposed one face of it) is completed: SAM,
     # prompted with the box of the model's points as the pose projects them and with the mask's own
     # interior, segments the view again; the pose is kept if the old mask lies inside the projected points'
@@ -796,23 +802,34 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
     by_id = {v.image_id: v for v in run.all}
     for v in run.all:  # a veto reason belongs to the last attempt
         v.info.pop("vetoed", None)
+    # doubtful poses wait for confident ones (main loop only: the retry pass's veto is already strict)
+    confident = (mc.confident_silhouette_agreement
+                 if mc.defer_candidates > 0 and min_agreement < mc.confident_silhouette_agreement else 0.0)
+
+    def attempt(iid: int) -> float | None:
+        """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
+        v = by_id[iid]
+        run.stage("register", v.name)
+        if not run.mapper.register_next_image(opts, iid):
+            return None
+        veto = _pose_veto(run, v, min_agreement)
+        if veto:  # a pose that contradicts the view's object mask: undone, as COLMAP's frame filter does
+            undo(iid)
+            v.info["vetoed"] = veto
+            return None
+        return _pose_agreement(run, v) if confident > 0 else 1.0
+
+    def undo(iid: int) -> None:
+        run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
+
     since_global = 0
     while True:
         t = time.time()
         run.stage("next view")
         nxt = [i for i in run.mapper.find_next_images(opts, False) if by_id[i].status != "registered"]
-        registered_id = None
-        for iid in nxt:
-            v = by_id[iid]
-            run.stage("register", v.name)
-            if run.mapper.register_next_image(opts, iid):
-                veto = _pose_veto(run, v, min_agreement)
-                if veto:  # a pose that contradicts the view's object mask: undone, as COLMAP's frame filter does
-                    run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
-                    v.info["vetoed"] = veto
-                    continue
-                registered_id = iid
-                break
+        registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
+        if was_deferred:
+            by_id[registered_id].info["deferred"] = True
         run.timed("register", t)
         if registered_id is None:
             break
@@ -972,6 +989,41 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     inside = int(np.sum(dil[vv[ok], u[ok]]))
     # points beyond the image border (an object larger than the frame) tell nothing; behind the camera: off
     return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
+
+
+def confident_first(candidates, attempt, undo, confident: float, max_deferred: int) -> tuple[Any, bool]:
+    """The candidate to register now, and whether it had been put back: candidates are tried in order;
+    ``attempt(c)`` registers c and returns its silhouette agreement (None: no pose, nothing to undo).  With
+    ``confident`` > 0 a pose agreeing less is undone (``undo(c)``) and the next candidate tried, at most
+    ``max_deferred`` times; when none is confident, the put-back poses are tried again, best agreement
+    first (so a doubtful pose - an occluded view's, or a mirror match's - waits for the confident ones
+    but is never lost).  Returns (None, False) when no candidate registers."""
+    deferred: list[tuple[float, int, Any]] = []
+    for c in candidates:
+        if confident > 0 and len(deferred) >= max_deferred:
+            break
+        agree = attempt(c)
+        if agree is None:
+            continue
+        if confident > 0 and np.isfinite(agree) and agree < confident:
+            undo(c)
+            deferred.append((agree, -len(deferred), c))
+            continue
+        return c, False
+    for _agree, _order, c in sorted(deferred, reverse=True):
+        if attempt(c) is not None:
+            return c, True
+    return None, False
+
+
+def _pose_agreement(run: _Run, v: View) -> float:
+    """Silhouette agreement of the pose ``v`` is registered at now (nan when it cannot be computed)."""
+    img = run.rec.image(v.image_id)
+    try:
+        return _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
+    except Exception as exc:  # the check must never break the run
+        log.debug("silhouette agreement: %s", exc)
+        return float("nan")
 
 
 def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:

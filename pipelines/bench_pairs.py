@@ -1,0 +1,151 @@
+"""Which views of a set can be linked by right matches at all: every pair matched, checked against GT.
+
+For a multi-view set with ground truth (``datasets.py``: lego, lego-ring, dtu24, dtu37, synthetic) every
+pair of its views is matched on the object crops exactly as the reconstruction matches them
+(``sfm.matching.match_views``, GT masks, the mapper's crop size and enlargement), and each pair reports
+the GT relative rotation, the matches, the fundamental-matrix RANSAC inliers (OpenCV MAGSAC, 4 px) and how
+many of those inliers agree with the GT epipolar geometry (Sampson distance < 3 px).  A pair is "right"
+when at least ``--min-right`` of its inliers agree with GT and they are the majority, "wrong" when it has
+that many inliers and most disagree (mirror or repeated-structure matches), and the views are grouped
+into the connected components of the right pairs: views in different components cannot be placed
+relative to each other by any method built on these correspondences, whatever its pair selection.
+
+    python pipelines/bench_pairs.py --set lego --matcher xfeat --out /tmp/pairs_lego_xfeat.md
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from datasets import prepare_dtu, prepare_lego, prepare_synthetic  # noqa: E402
+
+
+def _sampson(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    a = np.c_[x0, np.ones(len(x0))]
+    b = np.c_[x1, np.ones(len(x1))]
+    Fa, Ftb = a @ F.T, b @ F
+    num = np.sum(b * Fa, axis=1) ** 2
+    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
+    return np.sqrt(num / np.maximum(den, 1e-18))
+
+
+def _components(nodes: list[str], edges: list[tuple[str, str]]) -> list[list[str]]:
+    parent = {n: n for n in nodes}
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for a, b in edges:
+        parent[find(a)] = find(b)
+    groups: dict[str, list[str]] = {}
+    for n in nodes:
+        groups.setdefault(find(n), []).append(n)
+    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--set", default="lego", help="lego, lego-ring, dtu24, dtu37 or synthetic")
+    ap.add_argument("--views", type=int, default=12)
+    ap.add_argument("--matcher", default="xfeat")
+    ap.add_argument("--min-right", type=int, default=30, help="GT-consistent inliers for a right pair")
+    ap.add_argument("--work", default="/tmp/popesfm_bench_pairs")
+    ap.add_argument("--out", default=None, help="markdown report (default: WORK/SET_MATCHER.md)")
+    args = ap.parse_args()
+
+    from scipy.spatial.transform import Rotation
+
+    from popesfm.models.match import build_matcher
+    from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
+    from popesfm.sfm.matching import match_views
+    from popesfm.sfm.views import View
+
+    work = Path(args.work) / args.set
+    if args.set in ("lego", "lego-ring"):
+        s = prepare_lego(work, views=args.views, layout="ring" if args.set == "lego-ring" else "hemisphere")
+    elif args.set.startswith("dtu"):
+        s = prepare_dtu(work, scan=int(args.set[3:]), views=args.views)
+    elif args.set == "synthetic":
+        s = prepare_synthetic(work, views=args.views, seed=0)
+    else:
+        raise SystemExit(f"unknown set {args.set!r}")
+    names = sorted(s.gt)
+    mc = MapperConfig()
+    models = ReconstructConfig().models
+    kp = models.max_keypoints if args.matcher == models.matcher else None
+    matcher = build_matcher(args.matcher, **({"max_keypoints": kp} if kp else {}))
+
+    views = []
+    for n in names:
+        img = cv2.imread(str(s.images / n))
+        m = cv2.imread(str(s.root / "masks" / n), cv2.IMREAD_GRAYSCALE) > 0
+        ys, xs = np.nonzero(m)
+        views.append(View(n, s.images / n, img.shape[1], img.shape[0], s.K, mask_path=s.root / "masks" / n,
+                          box=np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], float)))
+    Ki = np.linalg.inv(s.K)
+    rows = []
+    t0 = time.time()
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            Ra, ta = s.gt[names[a]]
+            Rb, tb = s.gt[names[b]]
+            R = Rb @ Ra.T
+            t = tb - R @ ta
+            tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
+            F = Ki.T @ tx @ R @ Ki  # GT fundamental matrix, COLMAP pixels shifted to OpenCV's (-0.5)
+            m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
+            n_in = n_gt = 0
+            if len(m) >= 8:
+                try:
+                    _, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, 4.0, 0.999, 10000)
+                except cv2.error:
+                    inl = None
+                if inl is not None:
+                    inl = inl.ravel() > 0
+                    n_in = int(inl.sum())
+                    n_gt = int((_sampson(F, m.kpts0[inl] - 0.5, m.kpts1[inl] - 0.5) < 3.0).sum())
+            rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),
+                         "matches": len(m), "inliers": n_in, "gt_inliers": n_gt})
+            print(f"{names[a]} {names[b]} GT {rows[-1]['gt_rotation']:6.1f} deg  matches {len(m):4d}  "
+                  f"inliers {n_in:4d}  agreeing with GT {n_gt:4d}", flush=True)
+    secs = time.time() - t0
+
+    def right(r):
+        return r["gt_inliers"] >= args.min_right and 2 * r["gt_inliers"] >= r["inliers"]
+
+    def wrong(r):
+        return r["inliers"] >= args.min_right and not right(r)
+
+    comps = _components(names, [(r["a"], r["b"]) for r in rows if right(r)])
+    nearest = {n: min(r["gt_rotation"] for r in rows if n in (r["a"], r["b"])) for n in names}
+    lines = [f"## {s.name}: {len(names)} views, {len(rows)} pairs, matcher {args.matcher} ({secs:.0f} s)", "",
+             "| GT rotation | pairs | right | wrong (most inliers disagree with GT) |", "|---|---|---|---|"]
+    for lo, hi in [(0, 40), (40, 50), (50, 60), (60, 90), (90, 181)]:
+        r = [x for x in rows if lo <= x["gt_rotation"] < hi]
+        lines.append(f"| [{lo}, {hi}) | {len(r)} | {sum(map(right, r))} | {sum(map(wrong, r))} |")
+    lines += ["", f"Components of the right pairs (>= {args.min_right} inliers agreeing with GT): "
+              + "; ".join("{" + ", ".join(c) + "}" for c in comps), "",
+              "Nearest other view (GT rotation, degrees): "
+              + ", ".join(f"{n} {nearest[n]:.0f}" for n in names), ""]
+    out = Path(args.out) if args.out else Path(args.work) / f"{args.set}_{args.matcher}.md"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text("\n".join(lines))
+    out.with_suffix(".json").write_text(json.dumps({"set": s.name, "matcher": args.matcher, "rows": rows,
+                                                    "components": comps}, indent=1))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
