@@ -805,17 +805,24 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
     # doubtful poses wait for confident ones (main loop only: the retry pass's veto is already strict)
     confident = (mc.confident_silhouette_agreement
                  if mc.defer_candidates > 0 and min_agreement < mc.confident_silhouette_agreement else 0.0)
+    failures: dict[int, int] = {}  # failed or vetoed attempts per view
+    if confident > 0:
+        # COLMAP counts every attempt, a put-back one too, and stops offering a view after max_reg_trials:
+        # count only the attempts that fail here
+        opts.max_reg_trials = 1 << 30
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
         v = by_id[iid]
         run.stage("register", v.name)
         if not run.mapper.register_next_image(opts, iid):
+            failures[iid] = failures.get(iid, 0) + 1
             return None
         veto = _pose_veto(run, v, min_agreement)
         if veto:  # a pose that contradicts the view's object mask: undone, as COLMAP's frame filter does
             undo(iid)
             v.info["vetoed"] = veto
+            failures[iid] = failures.get(iid, 0) + 1
             return None
         return _pose_agreement(run, v) if confident > 0 else 1.0
 
@@ -826,7 +833,8 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
     while True:
         t = time.time()
         run.stage("next view")
-        nxt = [i for i in run.mapper.find_next_images(opts, False) if by_id[i].status != "registered"]
+        nxt = [i for i in run.mapper.find_next_images(opts, False)
+               if by_id[i].status != "registered" and failures.get(i, 0) < mc.max_reg_trials]
         registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
         if was_deferred:
             by_id[registered_id].info["deferred"] = True
