@@ -104,7 +104,7 @@ def main() -> None:
             R = Rb @ Ra.T
             t = tb - R @ ta
             tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-            F = Ki.T @ tx @ R @ Ki  # GT fundamental matrix, COLMAP pixels shifted to OpenCV's (-0.5)
+            F = Ki.T @ tx @ R @ Ki  # GT fundamental matrix (K and keypoints both in COLMAP pixels)
             m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
             n_in = n_gt = 0
             if len(m) >= 8:
@@ -115,7 +115,7 @@ def main() -> None:
                 if inl is not None:
                     inl = inl.ravel() > 0
                     n_in = int(inl.sum())
-                    n_gt = int((_sampson(F, m.kpts0[inl] - 0.5, m.kpts1[inl] - 0.5) < 3.0).sum())
+                    n_gt = int((_sampson(F, m.kpts0[inl], m.kpts1[inl]) < 3.0).sum())
             rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),
                          "matches": len(m), "inliers": n_in, "gt_inliers": n_gt})
             print(f"{names[a]} {names[b]} GT {rows[-1]['gt_rotation']:6.1f} deg  matches {len(m):4d}  "
@@ -126,7 +126,7 @@ def main() -> None:
         return r["gt_inliers"] >= args.min_right and 2 * r["gt_inliers"] >= r["inliers"]
 
     def wrong(r):
-        return r["inliers"] >= args.min_right and not right(r)
+        return r["inliers"] >= args.min_right and 2 * r["gt_inliers"] < r["inliers"]
 
     comps = _components(names, [(r["a"], r["b"]) for r in rows if right(r)])
     nearest = {n: min(r["gt_rotation"] for r in rows if n in (r["a"], r["b"])) for n in names}

@@ -157,6 +157,8 @@ def prepare_lego(root: Path, views: int = 12, layout: str = "hemisphere") -> Mul
     else:
         el = np.degrees([np.arcsin(T[2, 3] / np.linalg.norm(T[:3, 3])) for T in c2w])
         band = [int(i) for i in order if LEGO_RING_ELEVATION[0] <= el[i] < LEGO_RING_ELEVATION[1]]
+        if views >= len(band):
+            raise ValueError(f"lego-ring: at most {len(band) - 1} views (one render of the band is the prompt)")
         picks = []
         for target in np.linspace(-np.pi, np.pi, views, endpoint=False):
             free = [i for i in band if i not in picks]

@@ -315,6 +315,15 @@ def test_confident_poses_are_registered_before_doubtful_ones():
     assert run({"a": None, "b": None})[0] == (None, False)
     # an agreement that cannot be computed (no mask) does not hold a view back
     assert run({"a": float("nan"), "b": 1.0})[0] == ("a", False)
+    # the put-back poses no longer register: the candidates not tried yet are, without waiting
+    tries = {"a": [0.8, None], "b": [0.8, None], "c": [0.7]}
+
+    def flaky(c):
+        return tries[c].pop(0)
+
+    assert confident_first(["a", "b", "c"], flaky, lambda c: None, 0.9, 2) == ("c", False)
+    # max_deferred 0: no waiting (the first pose that registers)
+    assert run({"a": 0.6, "b": 1.0}, max_deferred=0)[0] == ("a", False)
 
 
 def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():

@@ -8,7 +8,8 @@ The loop, in the order it runs (each step a short function below)::
     match   = matcher on the object crops, back to full-image pixels                       [cached]
     db      = quantised keypoints + matches + verified two-view geometries                 (database)
     init    = POPE two-view pose prompt <-> best view, triangulate                         (twoview)
-    loop    { next-best view -> PnP -> silhouette veto -> triangulate -> local GTSAM BA -> filter -> checkpoint }
+    loop    { next-best view -> PnP -> silhouette veto (doubtful poses wait for confident ones)
+              -> triangulate -> local GTSAM BA -> filter -> checkpoint }
     retry   = failed views x more registered views: match, append to the graph, loop again  [cached]
     finish  = global GTSAM BA, retriangulate, filter, write OUT/                           (state)
 
@@ -16,7 +17,8 @@ The correspondence graph, next-best-view selection (most visible 3-D points), Pn
 (LO-RANSAC + refinement, as ``pycolmap.estimate_and_refine_absolute_pose``), track continuation,
 merging and filtering are pycolmap's ``IncrementalMapper``; bundle adjustment is GTSAM
 (:mod:`popesfm.geometry.bundle`).  Views that fail are retried each time the model has grown (up to
-``max_reg_trials``); after the main loop the retry pass matches them to more registered views and tries
+``max_reg_trials`` failed attempts; a pose put back to wait for confident ones is not a failure, see
+:func:`confident_first`); after the main loop the retry pass matches them to more registered views and tries
 again (``retry_rounds``, ``retry_neighbors``); a view that still fails keeps a precise reason.
 
 Poses in the output follow pycolmap: ``cam_from_world`` (OpenCV axes); the world frame is the prompt
@@ -29,9 +31,10 @@ import dataclasses
 import logging
 import os
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -40,6 +43,8 @@ from ..io import ImageError, Intrinsics, image_size, intrinsics_prior, list_imag
 from ..io import save_mask
 from .state import OutputLayout, atomic_write_json, read_report, write_model_atomic
 from .views import View
+
+T = TypeVar("T")
 
 log = logging.getLogger("popesfm.mapper")
 
@@ -90,9 +95,11 @@ class MapperConfig:
     min_silhouette_agreement: float = 0.5
     retry_min_silhouette_agreement: float = 0.975
     # Confident views first: in the main loop a pose that passes the loose veto but agrees less than
-    # confident_silhouette_agreement is put back while up to defer_candidates other candidates are tried;
-    # it is registered only when none of them is confident (occluded views still get in, later), so a
-    # chain of right registrations can reach a view before a mirror-matched pose of it does (0 = off).
+    # confident_silhouette_agreement is put back and the next candidate tried (at most defer_candidates
+    # poses put back per step); the best put-back pose is registered only when no candidate is confident
+    # (occluded views still get in, later), so a chain of right registrations can reach a view before a
+    # mirror-matched pose of it does.  An agreement that cannot be computed (no mask) does not wait.
+    # defer_candidates = 0: off.
     confident_silhouette_agreement: float = 0.9
     defer_candidates: int = 8
     # Before a veto, a mask that misses part of the object (SAM proposed one face of it) is completed: SAM,
@@ -791,9 +798,10 @@ def _failure_reason(run: _Run, v: View) -> str:
     return f"PnP failed with {nvis} visible 3D points"
 
 
-def _incremental(run: _Run, min_agreement: float | None = None) -> None:
+def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = True) -> None:
     """Register views one by one (next-best first), triangulate, refine, checkpoint after each.
-    ``min_agreement``: the silhouette veto's threshold (default ``mapper.min_silhouette_agreement``)."""
+    ``min_agreement``: the silhouette veto's threshold (default ``mapper.min_silhouette_agreement``);
+    ``defer``: doubtful poses wait for confident ones (:func:`confident_first`; the main loop only)."""
     mc = run.cfg.mapper
     if min_agreement is None:
         min_agreement = mc.min_silhouette_agreement
@@ -802,10 +810,9 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
     by_id = {v.image_id: v for v in run.all}
     for v in run.all:  # a veto reason belongs to the last attempt
         v.info.pop("vetoed", None)
-    # doubtful poses wait for confident ones (main loop only: the retry pass's veto is already strict)
-    confident = (mc.confident_silhouette_agreement
-                 if mc.defer_candidates > 0 and min_agreement < mc.confident_silhouette_agreement else 0.0)
+    confident = mc.confident_silhouette_agreement if defer and mc.defer_candidates > 0 else 0.0
     failures: dict[int, int] = {}  # failed or vetoed attempts per view
+    fresh_completion: set[int] = set()  # views whose mask the last attempt's pose completed
     if confident > 0:
         # COLMAP counts every attempt, a put-back one too, and stops offering a view after max_reg_trials:
         # count only the attempts that fail here
@@ -818,16 +825,25 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
         if not run.mapper.register_next_image(opts, iid):
             failures[iid] = failures.get(iid, 0) + 1
             return None
-        veto = _pose_veto(run, v, min_agreement)
+        had_completion = "mask_completed" in v.info
+        veto, agree = _pose_veto(run, v, min_agreement)
         if veto:  # a pose that contradicts the view's object mask: undone, as COLMAP's frame filter does
             undo(iid)
             v.info["vetoed"] = veto
             failures[iid] = failures.get(iid, 0) + 1
             return None
-        return _pose_agreement(run, v) if confident > 0 else 1.0
+        if not had_completion and "mask_completed" in v.info:
+            fresh_completion.add(iid)
+        if confident <= 0:
+            return 1.0
+        return agree if np.isfinite(agree) else _pose_agreement(run, v)
 
     def undo(iid: int) -> None:
         run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
+        if iid in fresh_completion:  # a silhouette completed by a pose that is put back is not kept
+            fresh_completion.discard(iid)
+            by_id[iid].info.pop("mask_completed", None)
+            _silhouette_file(run, by_id[iid]).unlink(missing_ok=True)
 
     since_global = 0
     while True:
@@ -836,6 +852,7 @@ def _incremental(run: _Run, min_agreement: float | None = None) -> None:
         nxt = [i for i in run.mapper.find_next_images(opts, False)
                if by_id[i].status != "registered" and failures.get(i, 0) < mc.max_reg_trials]
         registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
+        fresh_completion.clear()
         if was_deferred:
             by_id[registered_id].info["deferred"] = True
         run.timed("register", t)
@@ -999,21 +1016,28 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
 
 
-def confident_first(candidates, attempt, undo, confident: float, max_deferred: int) -> tuple[Any, bool]:
-    """The candidate to register now, and whether it had been put back: candidates are tried in order;
-    ``attempt(c)`` registers c and returns its silhouette agreement (None: no pose, nothing to undo).  With
-    ``confident`` > 0 a pose agreeing less is undone (``undo(c)``) and the next candidate tried, at most
-    ``max_deferred`` times; when none is confident, the put-back poses are tried again, best agreement
-    first (so a doubtful pose - an occluded view's, or a mirror match's - waits for the confident ones
-    but is never lost).  Returns (None, False) when no candidate registers."""
-    deferred: list[tuple[float, int, Any]] = []
-    for c in candidates:
-        if confident > 0 and len(deferred) >= max_deferred:
+def confident_first(candidates: Sequence[T], attempt: Callable[[T], float | None], undo: Callable[[T], None],
+                    confident: float, max_deferred: int) -> tuple[T | None, bool]:
+    """The candidate to register now, and whether it had been put back.
+
+    Candidates are tried in order; ``attempt(c)`` registers c and returns its silhouette agreement (None:
+    no pose, nothing to undo; nan: not computable, taken as confident).  With ``confident`` > 0 and
+    ``max_deferred`` > 0, a pose agreeing less is undone (``undo(c)``) and the next candidate tried, until
+    ``max_deferred`` poses are put back; when none is confident, the put-back poses are tried again, best
+    agreement first, and if none of them registers any more, the candidates not tried yet, without waiting
+    (so a doubtful pose - an occluded view's, or a mirror match's - waits for the confident ones but is
+    never lost).  Returns (None, False) when no candidate registers."""
+    waiting = confident > 0 and max_deferred > 0
+    deferred: list[tuple[float, int, T]] = []
+    untried = list(candidates)
+    while untried:
+        if waiting and len(deferred) >= max_deferred:
             break
+        c = untried.pop(0)
         agree = attempt(c)
         if agree is None:
             continue
-        if confident > 0 and np.isfinite(agree) and agree < confident:
+        if waiting and np.isfinite(agree) and agree < confident:
             undo(c)
             deferred.append((agree, -len(deferred), c))
             continue
@@ -1021,6 +1045,9 @@ def confident_first(candidates, attempt, undo, confident: float, max_deferred: i
     for _agree, _order, c in sorted(deferred, reverse=True):
         if attempt(c) is not None:
             return c, True
+    for c in untried:
+        if attempt(c) is not None:
+            return c, False
     return None, False
 
 
@@ -1034,16 +1061,17 @@ def _pose_agreement(run: _Run, v: View) -> float:
         return float("nan")
 
 
-def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:
-    """Why the pose the mapper just registered ``v`` at must be undone (it contradicts v's object mask), or ""."""
+def _pose_veto(run: _Run, v: View, min_agreement: float) -> tuple[str, float]:
+    """Why the pose the mapper just registered ``v`` at must be undone (it contradicts v's object mask), or
+    "", and the pose's silhouette agreement (after a completion of the mask; nan when not computed)."""
     if min_agreement <= 0:
-        return ""
+        return "", float("nan")
     img = run.rec.image(v.image_id)
     try:
         agree = _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
     except Exception as exc:  # the check must never break the run
         log.debug("pose veto: %s", exc)
-        return ""
+        return "", float("nan")
     if np.isfinite(agree) and agree < min_agreement and run.cfg.mapper.complete_masks:
         done = _complete_mask(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id), min_agreement)
         if done is not None:
@@ -1051,12 +1079,12 @@ def _pose_veto(run: _Run, v: View, min_agreement: float) -> str:
             v.info["mask_completed"] = done
             log.info("%s: mask completed by the pose (%d -> %d px), agreement %.1f%% -> %.1f%%", v.name,
                      done["area_before"], done["area_after"], 100 * agree, 100 * done["agreement_after"])
-            return ""
+            return "", float(done["agreement_after"])
     if np.isfinite(agree) and agree < min_agreement:
         return (f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
                 f"project onto the object's silhouette (< {100 * min_agreement:.1f}%: a repeated "
-                f"or symmetric structure matched to the wrong side, or a mask that misses part of the object)")
-    return ""
+                f"or symmetric structure matched to the wrong side, or a mask that misses part of the object)"), agree
+    return "", agree
 
 
 def _global_refine(run: _Run, opts, tri) -> None:
@@ -1219,7 +1247,7 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
         run.timed("verify", t)
         run.report["pairs"] = len(pair_matches)
         before = {v.name for v in run.views if v.status == "registered"}
-        _incremental(run, mc.retry_min_silhouette_agreement)
+        _incremental(run, mc.retry_min_silhouette_agreement, defer=False)
         added = [v.name for v in run.views if v.status == "registered" and v.name not in before]
         log_.append({"round": len(log_) + 1, "failed": [run.all[i].name for i in failed], "pairs": len(new),
                      "registered": added, "seconds": round(time.time() - t, 2)})
