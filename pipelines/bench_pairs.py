@@ -29,30 +29,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from datasets import prepare_dtu, prepare_lego, prepare_synthetic  # noqa: E402
 
 
-def _sampson(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    a = np.c_[x0, np.ones(len(x0))]
-    b = np.c_[x1, np.ones(len(x1))]
-    Fa, Ftb = a @ F.T, b @ F
-    num = np.sum(b * Fa, axis=1) ** 2
-    den = Fa[:, 0] ** 2 + Fa[:, 1] ** 2 + Ftb[:, 0] ** 2 + Ftb[:, 1] ** 2
-    return np.sqrt(num / np.maximum(den, 1e-18))
-
-
 def _components(nodes: list[str], edges: list[tuple[str, str]]) -> list[list[str]]:
-    parent = {n: n for n in nodes}
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
 
-    def find(a):
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
-
-    for a, b in edges:
-        parent[find(a)] = find(b)
-    groups: dict[str, list[str]] = {}
-    for n in nodes:
-        groups.setdefault(find(n), []).append(n)
-    return sorted((sorted(g) for g in groups.values()), key=lambda g: (-len(g), g))
+    idx = {n: k for k, n in enumerate(nodes)}
+    a = [idx[e[0]] for e in edges]
+    b = [idx[e[1]] for e in edges]
+    _, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(nodes),) * 2), directed=False)
+    groups = [sorted(n for n in nodes if label[idx[n]] == g) for g in set(label)]
+    return sorted(groups, key=lambda g: (-len(g), g))
 
 
 def main() -> None:
@@ -67,6 +53,8 @@ def main() -> None:
 
     from scipy.spatial.transform import Rotation
 
+    from popesfm.crop import mask_box
+    from popesfm.geometry.twoview import sampson_error
     from popesfm.models.match import build_matcher
     from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views
@@ -91,10 +79,8 @@ def main() -> None:
     for n in names:
         img = cv2.imread(str(s.images / n))
         m = cv2.imread(str(s.root / "masks" / n), cv2.IMREAD_GRAYSCALE) > 0
-        ys, xs = np.nonzero(m)
         views.append(View(n, s.images / n, img.shape[1], img.shape[0], s.K, mask_path=s.root / "masks" / n,
-                          box=np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], float)))
-    Ki = np.linalg.inv(s.K)
+                          box=mask_box(m)))
     rows = []
     t0 = time.time()
     for a in range(len(names)):
@@ -103,8 +89,6 @@ def main() -> None:
             Rb, tb = s.gt[names[b]]
             R = Rb @ Ra.T
             t = tb - R @ ta
-            tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])
-            F = Ki.T @ tx @ R @ Ki  # GT fundamental matrix (K and keypoints both in COLMAP pixels)
             m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
             n_in = n_gt = 0
             if len(m) >= 8:
@@ -115,7 +99,8 @@ def main() -> None:
                 if inl is not None:
                     inl = inl.ravel() > 0
                     n_in = int(inl.sum())
-                    n_gt = int((_sampson(F, m.kpts0[inl], m.kpts1[inl]) < 3.0).sum())
+                    # GT epipolar geometry (K and keypoints both in COLMAP pixels)
+                    n_gt = int((sampson_error(m.kpts0[inl], m.kpts1[inl], s.K, s.K, R, t) < 3.0).sum())
             rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),
                          "matches": len(m), "inliers": n_in, "gt_inliers": n_gt})
             print(f"{names[a]} {names[b]} GT {rows[-1]['gt_rotation']:6.1f} deg  matches {len(m):4d}  "

@@ -811,12 +811,12 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
     for v in run.all:  # a veto reason belongs to the last attempt
         v.info.pop("vetoed", None)
     confident = mc.confident_silhouette_agreement if defer and mc.defer_candidates > 0 else 0.0
+    # COLMAP counts every attempt, a put-back one too, and stops offering a view after max_reg_trials:
+    # the failed attempts are counted here instead (each call has a fresh IncrementalMapper, as COLMAP's count)
     failures: dict[int, int] = {}  # failed or vetoed attempts per view
+    opts.max_reg_trials = 1 << 30
     fresh_completion: set[int] = set()  # views whose mask the last attempt's pose completed
-    if confident > 0:
-        # COLMAP counts every attempt, a put-back one too, and stops offering a view after max_reg_trials:
-        # count only the attempts that fail here
-        opts.max_reg_trials = 1 << 30
+    agreement: dict[int, float] = {}  # silhouette agreement of each view's last pose
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
@@ -834,9 +834,8 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
             return None
         if not had_completion and "mask_completed" in v.info:
             fresh_completion.add(iid)
-        if confident <= 0:
-            return 1.0
-        return agree if np.isfinite(agree) else _pose_agreement(run, v)
+        agreement[iid] = agree if np.isfinite(agree) else _pose_agreement(run, v)
+        return agreement[iid]
 
     def undo(iid: int) -> None:
         run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
@@ -861,9 +860,7 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
         v = by_id[registered_id]
         v.status, v.reason = "registered", ""
         v.info.pop("vetoed", None)
-        img = run.rec.image(registered_id)
-        agree = _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
-        v.info["silhouette_agreement"] = round(agree, 4)
+        v.info["silhouette_agreement"] = round(agreement[registered_id], 4)
         v.info["registration_order"] = int(run.rec.num_reg_images())
         t = time.time()
         run.stage("triangulate", v.name)
@@ -1066,12 +1063,8 @@ def _pose_veto(run: _Run, v: View, min_agreement: float) -> tuple[str, float]:
     "", and the pose's silhouette agreement (after a completion of the mask; nan when not computed)."""
     if min_agreement <= 0:
         return "", float("nan")
+    agree = _pose_agreement(run, v)
     img = run.rec.image(v.image_id)
-    try:
-        agree = _silhouette_agreement(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id))
-    except Exception as exc:  # the check must never break the run
-        log.debug("pose veto: %s", exc)
-        return "", float("nan")
     if np.isfinite(agree) and agree < min_agreement and run.cfg.mapper.complete_masks:
         done = _complete_mask(run, v, img.cam_from_world().matrix(), run.rec.camera(img.camera_id), min_agreement)
         if done is not None:
