@@ -9,6 +9,9 @@ when at least ``--min-right`` of its inliers agree with GT and they are the majo
 that many inliers and most disagree (mirror or repeated-structure matches), and the views are grouped
 into the connected components of the right pairs: views in different components cannot be placed
 relative to each other by any method built on these correspondences, whatever its pair selection.
+The prompt is one of the nodes (its crop K and mask), as in the reconstruction, where it is paired with
+every view; each pair also reports the relative rotation the essential matrix gives (``relative_pose`` with
+the defaults) and its error against GT, so a "wrong" pair shows what pose it would put in the model.
 
     python pipelines/bench_pairs.py --set lego --matcher xfeat --out /tmp/pairs_lego_xfeat.md
 """
@@ -47,6 +50,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--matcher", default="xfeat")
     ap.add_argument("--min-right", type=int, default=30, help="GT-consistent inliers for a right pair")
+    ap.add_argument("--no-prompt", action="store_true", help="pairs of the views only, without the prompt")
     ap.add_argument("--work", default="/tmp/popesfm_bench_pairs")
     ap.add_argument("--out", default=None, help="markdown report (default: WORK/SET_MATCHER.md)")
     args = ap.parse_args()
@@ -54,7 +58,7 @@ def main() -> None:
     from scipy.spatial.transform import Rotation
 
     from popesfm.crop import mask_box
-    from popesfm.geometry.twoview import sampson_error
+    from popesfm.geometry.twoview import relative_pose, rotation_angle_deg, sampson_error
     from popesfm.models.match import build_matcher
     from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views
@@ -69,7 +73,8 @@ def main() -> None:
         s = prepare_synthetic(work, views=args.views, seed=0)
     else:
         raise SystemExit(f"unknown set {args.set!r}")
-    names = sorted(s.gt)
+    names = sorted(s.gt) + ([] if args.no_prompt else ["prompt.png"])
+    gt = dict(s.gt, **({} if args.no_prompt else {"prompt.png": s.prompt_gt}))
     mc = MapperConfig()
     models = ReconstructConfig().models
     kp = models.max_keypoints if args.matcher == models.matcher else None
@@ -77,20 +82,22 @@ def main() -> None:
 
     views = []
     for n in names:
-        img = cv2.imread(str(s.images / n))
+        path = s.prompt if n == "prompt.png" else s.images / n
+        img = cv2.imread(str(path))
         m = cv2.imread(str(s.root / "masks" / n), cv2.IMREAD_GRAYSCALE) > 0
-        views.append(View(n, s.images / n, img.shape[1], img.shape[0], s.K, mask_path=s.root / "masks" / n,
-                          box=mask_box(m)))
+        views.append(View(n, path, img.shape[1], img.shape[0], s.prompt_K if n == "prompt.png" else s.K,
+                          is_prompt=n == "prompt.png", mask_path=s.root / "masks" / n, box=mask_box(m)))
     rows = []
     t0 = time.time()
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
-            Ra, ta = s.gt[names[a]]
-            Rb, tb = s.gt[names[b]]
+            Ra, ta = gt[names[a]]
+            Rb, tb = gt[names[b]]
             R = Rb @ Ra.T
             t = tb - R @ ta
             m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
             n_in = n_gt = 0
+            est_err = None
             if len(m) >= 8:
                 try:
                     _, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, 4.0, 0.999, 10000)
@@ -100,11 +107,15 @@ def main() -> None:
                     inl = inl.ravel() > 0
                     n_in = int(inl.sum())
                     # GT epipolar geometry (K and keypoints both in COLMAP pixels)
-                    n_gt = int((sampson_error(m.kpts0[inl], m.kpts1[inl], s.K, s.K, R, t) < 3.0).sum())
+                    n_gt = int((sampson_error(m.kpts0[inl], m.kpts1[inl], views[a].K, views[b].K, R, t) < 3.0).sum())
+                pose = relative_pose(m.kpts0, m.kpts1, views[a].K, views[b].K)
+                if pose.R is not None:
+                    est_err = rotation_angle_deg(pose.R @ R.T)
             rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),
-                         "matches": len(m), "inliers": n_in, "gt_inliers": n_gt})
+                         "matches": len(m), "inliers": n_in, "gt_inliers": n_gt, "pose_error": est_err})
             print(f"{names[a]} {names[b]} GT {rows[-1]['gt_rotation']:6.1f} deg  matches {len(m):4d}  "
-                  f"inliers {n_in:4d}  agreeing with GT {n_gt:4d}", flush=True)
+                  f"inliers {n_in:4d}  agreeing with GT {n_gt:4d}  essential's rotation error "
+                  + ("-" if est_err is None else f"{est_err:.1f}"), flush=True)
     secs = time.time() - t0
 
     def right(r):
@@ -124,6 +135,14 @@ def main() -> None:
               + "; ".join("{" + ", ".join(c) + "}" for c in comps), "",
               "Nearest other view (GT rotation, degrees): "
               + ", ".join(f"{n} {nearest[n]:.0f}" for n in names), ""]
+    bad = [r for r in rows if wrong(r)]
+    if bad:
+        lines += ["Wrong pairs (the pose their matches give):", "",
+                  "| pair | GT rotation ° | inliers | agreeing with GT | essential's rotation error ° |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {r['a']} - {r['b']} | {r['gt_rotation']:.0f} | {r['inliers']} | {r['gt_inliers']} | "
+                  + ("-" if r["pose_error"] is None else f"{r['pose_error']:.0f}") + " |" for r in bad]
+        lines.append("")
     out = Path(args.out) if args.out else Path(args.work) / f"{args.set}_{args.matcher}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines))

@@ -408,3 +408,101 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
             off = np.hstack([Ry @ T[:, :3], (Ry @ T[:, 3])[:, None]])
             assert _complete_mask(run, v, off, cam, thr) is None
     assert done >= 2
+
+
+def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run):
+    """Ghost registrations: in a right model every view's verified matches agree with the relative poses and
+    nothing is taken out; a view moved to the far side of the object (as a mirror match puts it) is
+    contradicted by its matches with its true neighbours, taken out and offered again; the prompt and the
+    bootstrap view (the gauge) never are."""
+    from types import SimpleNamespace
+
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    from popesfm.sfm.consistency import load_verified_pairs, pair_support
+    from popesfm.sfm.mapper import MapperConfig, _evict_contradicted
+    from popesfm.sfm.views import View
+
+    out = full_run.out_dir
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))  # a copy: the fixture's model stays as it is
+    db = pycolmap.Database.open(str(out / "cache" / "database.db"))
+    try:
+        mapper = pycolmap.IncrementalMapper(pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions()))
+        mapper.begin_reconstruction(rec)
+        pairs = load_verified_pairs(db)
+    finally:
+        db.close()
+    report = full_run.report
+    views = [View(name=img.name, path=Path(img.name), width=0, height=0, K=np.eye(3), image_id=iid,
+                  is_prompt=img.name == report["prompt"]["name"], status="registered")
+             for iid, img in rec.images.items() if img.has_pose]
+    run = SimpleNamespace(rec=rec, mapper=mapper, all=views, prompt=next(v for v in views if v.is_prompt),
+                          report={"bootstrap": {"view": report["bootstrap"]["view"]}},
+                          cfg=SimpleNamespace(mapper=MapperConfig()))
+    support = pair_support(rec, pairs, MapperConfig().pair_max_error)
+    assert len(support) == len(views) and min(s.ratio for s in support.values()) > 0.8
+    shares = [v["pair_consistency"] for v in report["views"] if v["status"] == "registered"]  # in the report
+    assert len(shares) == len(views) - 1 and all(0.8 * n < a <= n for a, n in shares)
+    assert _evict_contradicted(run, pairs) == []
+
+    # the ghost: a view turned half way round the object (about the vertical through the points' centre)
+    centre = np.median(np.array([p.xyz for p in rec.points3D.values()]), axis=0)
+    up = -rec.image(run.prompt.image_id).cam_from_world().rotation.matrix()[1]  # the prompt's "up", world axes
+    boot = report["bootstrap"]["view"]
+    ghost = next(v for v in views if not v.is_prompt and v.name != boot)
+    flip = Rotation.from_rotvec(np.pi * up).as_matrix()  # world -> world, 180 deg about `up` through centre
+    T = rec.image(ghost.image_id).cam_from_world().matrix()
+    R, t = T[:, :3] @ flip.T, T[:, 3] + T[:, :3] @ (centre - flip.T @ centre)
+    rec.frame(rec.image(ghost.image_id).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    s = pair_support(rec, pairs, MapperConfig().pair_max_error)[ghost.image_id]
+    assert s.ratio < 0.2 and s.inconsistent >= MapperConfig().contradiction_min_matches
+    assert _evict_contradicted(run, pairs) == [ghost.image_id]
+    assert not rec.image(ghost.image_id).has_pose and ghost.status == "detected"
+    assert ghost.info["evicted"][0]["disagreeing"] == s.inconsistent
+    assert sum(v.status == "registered" for v in views) == len(views) - 1
+    assert all(rec.image(v.image_id).has_pose for v in views if v is not ghost)
+    # the bootstrap view is never taken out, whatever its matches say
+    b = next(v for v in views if v.name == boot)
+    T = rec.image(b.image_id).cam_from_world().matrix()
+    rec.frame(rec.image(b.image_id).frame_id).rig_from_world = pycolmap.Rigid3d(
+        pycolmap.Rotation3d(T[:, :3] @ flip.T), T[:, 3] + T[:, :3] @ (centre - flip.T @ centre))
+    assert b.image_id not in _evict_contradicted(run, pairs)
+
+
+def test_pair_support_and_the_most_contradicted_view():
+    """consistency.py on exact geometry: four cameras round a point cloud; every pair agrees until one camera
+    is put on the far side; then that camera, not the neighbour whose only disagreeing pair is with it, is the
+    most contradicted; thresholds and protected views are honoured."""
+    import pycolmap
+
+    from popesfm.sfm.consistency import VerifiedPair, most_contradicted, pair_support
+    from popesfm.synthetic import orbit_camera, project
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-0.5, 0.5, (400, 3))
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480))
+    poses = {}
+    for iid, az in enumerate([0, 25, 50, 75], start=1):
+        poses[iid] = orbit_camera(az, 30, 3.0)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid}.png", camera_id=1, image_id=iid),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(poses[iid][0]), poses[iid][1]))
+    pts = {i: project(K, *poses[i], X) for i in poses}
+    pairs = [VerifiedPair(a, b, pts[a], pts[b]) for a in poses for b in poses if a < b]
+    support = pair_support(rec, pairs, 2.0)
+    assert all(s.ratio == 1.0 and s.inconsistent == 0 and len(s.pairs) == 3 for s in support.values())
+    assert most_contradicted(support, 0.5, 50, set()) is None
+    # camera 4 on the far side; one "mirror" pair (with camera 3) agrees with the wrong pose
+    R, t = orbit_camera(75 + 180, 30, 3.0)
+    rec.frame(rec.image(4).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    pairs[-1] = VerifiedPair(3, 4, pts[3], project(K, R, t, X))
+    support = pair_support(rec, pairs, 2.0)
+    assert support[4].pairs[3] == (400, 400) and support[4].pairs[1][0] < 40
+    assert support[4].ratio < 0.4 and support[1].ratio < 0.7 and support[3].ratio == 1.0
+    assert support[4].worst()[0] in (1, 2)
+    assert most_contradicted(support, 0.5, 50, set()) == 4
+    assert most_contradicted(support, 0.5, 50, {4}) is None  # camera 1 agrees on 2 of its 3 pairs
+    assert most_contradicted(support, 0.5, 10 ** 6, set()) is None
+    assert most_contradicted(support, 0.0, 50, set()) is None

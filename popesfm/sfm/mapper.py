@@ -41,6 +41,7 @@ import numpy as np
 from ..config import ModelConfig
 from ..io import ImageError, Intrinsics, image_size, intrinsics_prior, list_images, load_image, parse_intrinsics
 from ..io import save_mask
+from .consistency import load_verified_pairs, most_contradicted, pair_support
 from .state import OutputLayout, atomic_write_json, read_report, write_model_atomic
 from .views import View
 
@@ -102,6 +103,16 @@ class MapperConfig:
     # defer_candidates = 0: off.
     confident_silhouette_agreement: float = 0.9
     defer_candidates: int = 8
+    # Contradicted views out: after each registration, every registered view's verified inlier matches
+    # with the other registered views are checked against the model's relative poses (Sampson distance <
+    # pair_max_error); a view of which less than min_pair_consistency of them agree, with at least
+    # contradiction_min_matches disagreeing, is taken out of the model (worst first, one at a time) and
+    # offered again: a ghost registered through mirror matches before its true neighbours were in, whose
+    # matches with them contradict it once they are.  The prompt and the bootstrap view are never taken
+    # out; a view at most max_evictions times (then it stays).  min_pair_consistency = 0: off.
+    min_pair_consistency: float = 0.5
+    contradiction_min_matches: int = 50
+    max_evictions: int = 2
     # Before a veto, a mask that misses part of the object (SAM proposed one face of it) is completed: SAM,
     # prompted with the box of the model's points as the pose projects them and with the mask's own
     # interior, segments the view again; the pose is kept if the old mask lies inside the projected points'
@@ -817,6 +828,7 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
     opts.max_reg_trials = 1 << 30
     fresh_completion: set[int] = set()  # views whose mask the last attempt's pose completed
     agreement: dict[int, float] = {}  # silhouette agreement of each view's last pose
+    pairs = load_verified_pairs(run.db) if mc.min_pair_consistency > 0 else []
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
@@ -871,6 +883,8 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
         _bundle(run, local, "local bundle adjustment")
         run.mapper.complete_and_merge_tracks(tri)
         run.mapper.filter_points(opts)
+        for out in _evict_contradicted(run, pairs):
+            failures[out] = failures.get(out, 0) + 1
         since_global += 1
         if since_global >= mc.global_ba_every:
             _global_refine(run, opts, tri)
@@ -1011,6 +1025,39 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     inside = int(np.sum(dil[vv[ok], u[ok]]))
     # points beyond the image border (an object larger than the frame) tell nothing; behind the camera: off
     return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
+
+
+def _evict_contradicted(run: _Run, pairs: list) -> list[int]:
+    """Take the views whose verified matches mostly contradict the model out of it (worst first, support
+    recomputed after each), so they are offered again; returns their image ids (``mapper.min_pair_consistency``)."""
+    mc = run.cfg.mapper
+    if mc.min_pair_consistency <= 0 or not pairs:
+        return []
+    by_id = {v.image_id: v for v in run.all}
+    boot = run.report.get("bootstrap", {}).get("view")
+    protected = {run.prompt.image_id} | {v.image_id for v in run.all
+                                         if v.name == boot or len(v.info.get("evicted", [])) >= mc.max_evictions}
+    out = []
+    while True:
+        support = pair_support(run.rec, pairs, mc.pair_max_error)
+        iid = most_contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches, protected)
+        if iid is None:
+            return out
+        v, s = by_id[iid], support[iid]
+        other, n_bad = s.worst()
+        entry = {"after": int(run.rec.num_reg_images()), "agreeing": s.consistent, "disagreeing": s.inconsistent,
+                 "worst_pair": by_id[other].name if other in by_id else "", "worst_pair_disagreeing": n_bad}
+        log.info("%s: taken out of the model, %d of its %d verified matches with registered views disagree "
+                 "with it (%d with %s)", v.name, s.inconsistent, s.consistent + s.inconsistent, n_bad,
+                 entry["worst_pair"])
+        run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
+        v.status, v.reason = "detected", ""
+        for k in ("registration_order", "silhouette_agreement", "num_points2D_with_3D", "deferred"):
+            v.info.pop(k, None)
+        v.info.setdefault("evicted", []).append(entry)
+        if len(v.info["evicted"]) >= mc.max_evictions:
+            protected.add(iid)
+        out.append(iid)
 
 
 def confident_first(candidates: Sequence[T], attempt: Callable[[T], float | None], undo: Callable[[T], None],
@@ -1368,6 +1415,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     _global_refine(run, opts, tri)
     _retry_failed(run, pair_matches, cameras, db_path)
     _global_refine(run, opts, tri) if run.rec.num_reg_images() > 2 else None
+    _record_pair_consistency(run)
     _finalise_failures(run)
     run.stage("write")
     _write_ply(run)  # extracts the points' colours first, so the model below carries them too
@@ -1414,6 +1462,20 @@ def _centre_prompt_camera(run: _Run, pair_matches: dict) -> None:
                                    "reason": "the crop's principal point / focal length make a camera COLMAP "
                                              "rejects; keypoints moved onto a centred canvas (same rays)"}
     p.K, p.width, p.height = Kc, w2, h2
+
+
+def _record_pair_consistency(run: _Run) -> None:
+    """Each registered view's share of verified matches with the other registered views that agree with the
+    final model (report: ``pair_consistency`` = [agreeing, of]; a ghost left in shows as a low share)."""
+    try:
+        support = pair_support(run.rec, load_verified_pairs(run.db), run.cfg.mapper.pair_max_error)
+    except Exception as exc:  # a diagnostic: never breaks the run
+        log.debug("pair consistency: %s", exc)
+        return
+    for v in run.all:
+        s = support.get(v.image_id)
+        if s is not None:
+            v.info["pair_consistency"] = [s.consistent, s.consistent + s.inconsistent]
 
 
 def _finalise_failures(run: _Run) -> None:
