@@ -410,7 +410,7 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
     assert done >= 2
 
 
-def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run):
+def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tmp_path):
     """Ghost registrations: in a right model every view's verified matches agree with the relative poses and
     nothing is taken out; a view moved to the far side of the object (as a mirror match puts it) is
     contradicted by its matches with its true neighbours, taken out and offered again; the prompt and the
@@ -439,7 +439,7 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run):
              for iid, img in rec.images.items() if img.has_pose]
     run = SimpleNamespace(rec=rec, mapper=mapper, all=views, prompt=next(v for v in views if v.is_prompt),
                           report={"bootstrap": {"view": report["bootstrap"]["view"]}},
-                          cfg=SimpleNamespace(mapper=MapperConfig()))
+                          cfg=SimpleNamespace(mapper=MapperConfig()), layout=SimpleNamespace(cache=tmp_path))
     support = pair_support(rec, pairs, MapperConfig().pair_max_error)
     assert len(support) == len(views) and min(s.ratio for s in support.values()) > 0.8
     shares = [v["pair_consistency"] for v in report["views"] if v["status"] == "registered"]  # in the report
@@ -455,11 +455,15 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run):
     T = rec.image(ghost.image_id).cam_from_world().matrix()
     R, t = T[:, :3] @ flip.T, T[:, 3] + T[:, :3] @ (centre - flip.T @ centre)
     rec.frame(rec.image(ghost.image_id).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    ghost.info["mask_completed"] = {"area_before": 1, "area_after": 2}  # as if that pose had completed it
+    (tmp_path / "silhouettes").mkdir()
+    (tmp_path / "silhouettes" / f"{ghost.name}.png").write_bytes(b"")
     s = pair_support(rec, pairs, MapperConfig().pair_max_error)[ghost.image_id]
     assert s.ratio < 0.2 and s.inconsistent >= MapperConfig().contradiction_min_matches
     assert _evict_contradicted(run, pairs) == [ghost.image_id]
     assert not rec.image(ghost.image_id).has_pose and ghost.status == "detected"
     assert ghost.info["evicted"][0]["disagreeing"] == s.inconsistent
+    assert "mask_completed" not in ghost.info and not (tmp_path / "silhouettes" / f"{ghost.name}.png").exists()
     assert sum(v.status == "registered" for v in views) == len(views) - 1
     assert all(rec.image(v.image_id).has_pose for v in views if v is not ghost)
     # the bootstrap view is never taken out, whatever its matches say

@@ -828,7 +828,9 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
     opts.max_reg_trials = 1 << 30
     fresh_completion: set[int] = set()  # views whose mask the last attempt's pose completed
     agreement: dict[int, float] = {}  # silhouette agreement of each view's last pose
+    t = time.time()
     pairs = load_verified_pairs(run.db) if mc.min_pair_consistency > 0 else []
+    run.timed("consistency", t)
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
@@ -883,8 +885,10 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
         _bundle(run, local, "local bundle adjustment")
         run.mapper.complete_and_merge_tracks(tri)
         run.mapper.filter_points(opts)
+        t = time.time()
         for out in _evict_contradicted(run, pairs):
             failures[out] = failures.get(out, 0) + 1
+        run.timed("consistency", t)
         since_global += 1
         if since_global >= mc.global_ba_every:
             _global_refine(run, opts, tri)
@@ -1054,6 +1058,8 @@ def _evict_contradicted(run: _Run, pairs: list) -> list[int]:
         v.status, v.reason = "detected", ""
         for k in ("registration_order", "silhouette_agreement", "num_points2D_with_3D", "deferred"):
             v.info.pop(k, None)
+        if v.info.pop("mask_completed", None) is not None:  # completed by the pose taken out: not kept
+            _silhouette_file(run, v).unlink(missing_ok=True)
         v.info.setdefault("evicted", []).append(entry)
         if len(v.info["evicted"]) >= mc.max_evictions:
             protected.add(iid)
