@@ -58,7 +58,9 @@ def main() -> None:
     from scipy.spatial.transform import Rotation
 
     from popesfm.crop import mask_box
-    from popesfm.geometry.twoview import relative_pose, rotation_angle_deg, sampson_error
+    from popesfm.eval.metrics import relative_pose
+    from popesfm.geometry.twoview import relative_pose as estimate_relative_pose
+    from popesfm.geometry.twoview import rotation_angle_deg, sampson_error
     from popesfm.models.match import build_matcher
     from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views
@@ -91,10 +93,7 @@ def main() -> None:
     t0 = time.time()
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
-            Ra, ta = gt[names[a]]
-            Rb, tb = gt[names[b]]
-            R = Rb @ Ra.T
-            t = tb - R @ ta
+            R, t = relative_pose(gt[names[a]], gt[names[b]])  # X_b = R X_a + t
             m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
             n_in = n_gt = 0
             est_err = None
@@ -108,7 +107,7 @@ def main() -> None:
                     n_in = int(inl.sum())
                     # GT epipolar geometry (K and keypoints both in COLMAP pixels)
                     n_gt = int((sampson_error(m.kpts0[inl], m.kpts1[inl], views[a].K, views[b].K, R, t) < 3.0).sum())
-                pose = relative_pose(m.kpts0, m.kpts1, views[a].K, views[b].K)
+                pose = estimate_relative_pose(m.kpts0, m.kpts1, views[a].K, views[b].K)
                 if pose.R is not None:
                     est_err = rotation_angle_deg(pose.R @ R.T)
             rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),

@@ -410,15 +410,76 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
     assert done >= 2
 
 
+def test_pair_support_and_the_most_contradicted_view():
+    """consistency.py on exact geometry: four cameras round a point cloud (one with another focal length);
+    every pair agrees until one camera is put on the far side; then that camera, not the neighbour whose only
+    disagreeing pair is with it, is the most contradicted; thresholds and protected views are honoured."""
+    import pycolmap
+
+    from popesfm.sfm.consistency import VerifiedPair, contradicted, most_contradicted, pair_support
+    from popesfm.synthetic import orbit_camera, project
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-0.5, 0.5, (400, 3))
+    rec = pycolmap.Reconstruction()
+    Ks = {1: np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), 2: np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]])}
+    for cid, K in Ks.items():
+        rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(cid, "PINHOLE", K[0, 0], 640, 480))
+    poses, cam = {}, {1: 1, 2: 1, 3: 1, 4: 2}
+    for iid, (az, r) in enumerate([(0, 3.0), (25, 3.0), (50, 3.0), (75, 5.0)], start=1):
+        poses[iid] = orbit_camera(az, 30, r)
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid}.png", camera_id=cam[iid], image_id=iid),
+                                         pycolmap.Rigid3d(pycolmap.Rotation3d(poses[iid][0]), poses[iid][1]))
+    pts = {i: project(Ks[cam[i]], *poses[i], X) for i in poses}
+    pairs = [VerifiedPair(a, b, pts[a], pts[b]) for a in poses for b in poses if a < b]
+    support = pair_support(rec, pairs, 2.0)
+    assert all(s.ratio == 1.0 and s.disagreeing == 0 and len(s.pairs) == 3 for s in support.values())
+    assert most_contradicted(support, 0.5, 50, set()) is None
+    swapped = [p if p.b != 4 else VerifiedPair(p.a, p.b, pts[p.a], project(Ks[1], *poses[4], X))
+               for p in pairs]  # camera 4's points as if seen through camera 1's K
+    assert pair_support(rec, swapped, 2.0)[4].ratio < 0.2
+    # camera 4 on the far side; one "mirror" pair (with camera 3) agrees with the wrong pose
+    R, t = orbit_camera(75 + 180, 30, 5.0)
+    rec.frame(rec.image(4).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    pairs[-1] = VerifiedPair(3, 4, pts[3], project(Ks[2], R, t, X))
+    support = pair_support(rec, pairs, 2.0)
+    assert support[4].pairs[3] == (400, 400) and support[4].pairs[1][0] < 40
+    assert support[4].ratio < 0.4 and support[1].ratio < 0.7 and support[3].ratio == 1.0
+    assert support[4].worst()[0] in (1, 2)
+    assert contradicted(support, 0.5, 50) == [4]
+    assert most_contradicted(support, 0.5, 50, set()) == 4
+    assert most_contradicted(support, 0.5, 50, {4}) is None  # camera 1 agrees on 2 of its 3 pairs
+    assert most_contradicted(support, 0.5, 10 ** 6, set()) is None
+    assert most_contradicted(support, 0.0, 50, set()) is None
+    # without camera 4's pairs nobody is contradicted
+    assert all(s.ratio == 1.0 for s in pair_support(rec, pairs, 2.0, exclude={4}).values())
+
+
+def _flip_about_up(rec, image_id: int, centre: np.ndarray, up: np.ndarray) -> None:
+    """Turn an image's camera half way round the object (180 deg about ``up`` through ``centre``, world axes):
+    the pose a mirror match gives a view of the far side."""
+    import pycolmap
+    from scipy.spatial.transform import Rotation
+
+    flip = Rotation.from_rotvec(np.pi * up / np.linalg.norm(up)).as_matrix()
+    T = rec.image(image_id).cam_from_world().matrix()
+    R, t = T[:, :3] @ flip.T, T[:, 3] + T[:, :3] @ (centre - flip.T @ centre)
+    rec.frame(rec.image(image_id).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+
+
+def _centre_and_up(rec, prompt_id: int) -> tuple[np.ndarray, np.ndarray]:
+    centre = np.median(np.array([p.xyz for p in rec.points3D.values()]), axis=0)
+    return centre, -rec.image(prompt_id).cam_from_world().rotation.matrix()[1]  # the prompt's "up"
+
+
 def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tmp_path):
     """Ghost registrations: in a right model every view's verified matches agree with the relative poses and
     nothing is taken out; a view moved to the far side of the object (as a mirror match puts it) is
-    contradicted by its matches with its true neighbours, taken out and offered again; the prompt and the
-    bootstrap view (the gauge) never are."""
+    contradicted by its matches with its true neighbours and taken out (its mask completion discarded); the
+    bootstrap view never is, and a contradicted view that stays does not get its neighbours blamed."""
     from types import SimpleNamespace
 
     import pycolmap
-    from scipy.spatial.transform import Rotation
 
     from popesfm.sfm.consistency import load_verified_pairs, pair_support
     from popesfm.sfm.mapper import MapperConfig, _evict_contradicted
@@ -428,85 +489,82 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))  # a copy: the fixture's model stays as it is
     db = pycolmap.Database.open(str(out / "cache" / "database.db"))
     try:
-        mapper = pycolmap.IncrementalMapper(pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions()))
-        mapper.begin_reconstruction(rec)
+        cache = pycolmap.DatabaseCache.create(db, pycolmap.DatabaseCacheOptions())
         pairs = load_verified_pairs(db)
     finally:
         db.close()
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(rec)
     report = full_run.report
+    mc = MapperConfig()
     views = [View(name=img.name, path=Path(img.name), width=0, height=0, K=np.eye(3), image_id=iid,
                   is_prompt=img.name == report["prompt"]["name"], status="registered")
              for iid, img in rec.images.items() if img.has_pose]
-    run = SimpleNamespace(rec=rec, mapper=mapper, all=views, prompt=next(v for v in views if v.is_prompt),
-                          report={"bootstrap": {"view": report["bootstrap"]["view"]}},
-                          cfg=SimpleNamespace(mapper=MapperConfig()), layout=SimpleNamespace(cache=tmp_path))
-    support = pair_support(rec, pairs, MapperConfig().pair_max_error)
+    run = SimpleNamespace(rec=rec, mapper=mapper, cache=cache, all=views, cfg=SimpleNamespace(mapper=mc),
+                          prompt=next(v for v in views if v.is_prompt), layout=SimpleNamespace(cache=tmp_path),
+                          report={"bootstrap": {"view": report["bootstrap"]["view"]}})
+    opts = pycolmap.IncrementalMapperOptions()
+    support = pair_support(rec, pairs, mc.pair_max_error)
     assert len(support) == len(views) and min(s.ratio for s in support.values()) > 0.8
     shares = [v["pair_consistency"] for v in report["views"] if v["status"] == "registered"]  # in the report
     assert len(shares) == len(views) - 1 and all(0.8 * n < a <= n for a, n in shares)
-    assert _evict_contradicted(run, pairs) == []
+    assert 0.8 * report["prompt"]["pair_consistency"][1] < report["prompt"]["pair_consistency"][0]
+    assert _evict_contradicted(run, pairs, "", opts) == []
 
-    # the ghost: a view turned half way round the object (about the vertical through the points' centre)
-    centre = np.median(np.array([p.xyz for p in rec.points3D.values()]), axis=0)
-    up = -rec.image(run.prompt.image_id).cam_from_world().rotation.matrix()[1]  # the prompt's "up", world axes
+    centre, up = _centre_and_up(rec, run.prompt.image_id)
     boot = report["bootstrap"]["view"]
     ghost = next(v for v in views if not v.is_prompt and v.name != boot)
-    flip = Rotation.from_rotvec(np.pi * up).as_matrix()  # world -> world, 180 deg about `up` through centre
-    T = rec.image(ghost.image_id).cam_from_world().matrix()
-    R, t = T[:, :3] @ flip.T, T[:, 3] + T[:, :3] @ (centre - flip.T @ centre)
-    rec.frame(rec.image(ghost.image_id).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
+    _flip_about_up(rec, ghost.image_id, centre, up)
     ghost.info["mask_completed"] = {"area_before": 1, "area_after": 2}  # as if that pose had completed it
     (tmp_path / "silhouettes").mkdir()
     (tmp_path / "silhouettes" / f"{ghost.name}.png").write_bytes(b"")
-    s = pair_support(rec, pairs, MapperConfig().pair_max_error)[ghost.image_id]
-    assert s.ratio < 0.2 and s.inconsistent >= MapperConfig().contradiction_min_matches
-    assert _evict_contradicted(run, pairs) == [ghost.image_id]
+    s = pair_support(rec, pairs, mc.pair_max_error)[ghost.image_id]
+    assert s.ratio < 0.2 and s.disagreeing >= mc.contradiction_min_matches
+    assert _evict_contradicted(run, pairs, "x.png", opts) == [ghost.image_id]
     assert not rec.image(ghost.image_id).has_pose and ghost.status == "detected"
-    assert ghost.info["evicted"][0]["disagreeing"] == s.inconsistent
+    assert ghost.info["evicted"] == [{"after_registering": "x.png", "agreeing": s.agreeing,
+                                      "disagreeing": s.disagreeing, "worst_pair": ghost.info["evicted"][0]["worst_pair"],
+                                      "worst_pair_disagreeing": s.worst()[1]}]
     assert "mask_completed" not in ghost.info and not (tmp_path / "silhouettes" / f"{ghost.name}.png").exists()
     assert sum(v.status == "registered" for v in views) == len(views) - 1
     assert all(rec.image(v.image_id).has_pose for v in views if v is not ghost)
-    # the bootstrap view is never taken out, whatever its matches say
+    assert run.mapper is not mapper  # renewed on the same model
+    # the bootstrap view is never taken out, though contradicted, and its neighbours are not blamed for it
     b = next(v for v in views if v.name == boot)
-    T = rec.image(b.image_id).cam_from_world().matrix()
-    rec.frame(rec.image(b.image_id).frame_id).rig_from_world = pycolmap.Rigid3d(
-        pycolmap.Rotation3d(T[:, :3] @ flip.T), T[:, 3] + T[:, :3] @ (centre - flip.T @ centre))
-    assert b.image_id not in _evict_contradicted(run, pairs)
+    _flip_about_up(rec, b.image_id, centre, up)
+    s = pair_support(rec, pairs, mc.pair_max_error)
+    assert s[b.image_id].ratio < mc.min_pair_consistency
+    assert _evict_contradicted(run, pairs, "", opts) == []
 
 
-def test_pair_support_and_the_most_contradicted_view():
-    """consistency.py on exact geometry: four cameras round a point cloud; every pair agrees until one camera
-    is put on the far side; then that camera, not the neighbour whose only disagreeing pair is with it, is the
-    most contradicted; thresholds and protected views are honoured."""
-    import pycolmap
+def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run, tmp_path, monkeypatch):
+    """In the real loop: right after one view's registration its pose is replaced by its far-side ghost (as a
+    mirror match gives); the check that follows takes it out, the view is offered again, registered at the
+    right pose, and every view ends up as accurate as without the ghost."""
+    import popesfm.sfm.mapper as m
 
-    from popesfm.sfm.consistency import VerifiedPair, most_contradicted, pair_support
-    from popesfm.synthetic import orbit_camera, project
+    order = {v["name"]: v.get("registration_order", 0) for v in full_run.report["views"]}
+    target = sorted((o, n) for n, o in order.items() if o)[len(order) // 3][1]  # registered in the main loop
+    real_check, done = m._evict_contradicted, []
 
-    rng = np.random.default_rng(0)
-    X = rng.uniform(-0.5, 0.5, (400, 3))
-    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-    rec = pycolmap.Reconstruction()
-    rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(1, "PINHOLE", 500.0, 640, 480))
-    poses = {}
-    for iid, az in enumerate([0, 25, 50, 75], start=1):
-        poses[iid] = orbit_camera(az, 30, 3.0)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid}.png", camera_id=1, image_id=iid),
-                                         pycolmap.Rigid3d(pycolmap.Rotation3d(poses[iid][0]), poses[iid][1]))
-    pts = {i: project(K, *poses[i], X) for i in poses}
-    pairs = [VerifiedPair(a, b, pts[a], pts[b]) for a in poses for b in poses if a < b]
-    support = pair_support(rec, pairs, 2.0)
-    assert all(s.ratio == 1.0 and s.inconsistent == 0 and len(s.pairs) == 3 for s in support.values())
-    assert most_contradicted(support, 0.5, 50, set()) is None
-    # camera 4 on the far side; one "mirror" pair (with camera 3) agrees with the wrong pose
-    R, t = orbit_camera(75 + 180, 30, 3.0)
-    rec.frame(rec.image(4).frame_id).rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), t)
-    pairs[-1] = VerifiedPair(3, 4, pts[3], project(K, R, t, X))
-    support = pair_support(rec, pairs, 2.0)
-    assert support[4].pairs[3] == (400, 400) and support[4].pairs[1][0] < 40
-    assert support[4].ratio < 0.4 and support[1].ratio < 0.7 and support[3].ratio == 1.0
-    assert support[4].worst()[0] in (1, 2)
-    assert most_contradicted(support, 0.5, 50, set()) == 4
-    assert most_contradicted(support, 0.5, 50, {4}) is None  # camera 1 agrees on 2 of its 3 pairs
-    assert most_contradicted(support, 0.5, 10 ** 6, set()) is None
-    assert most_contradicted(support, 0.0, 50, set()) is None
+    def ghost_then_check(run, pairs, after, opts):
+        if after == target and not done:
+            done.append(after)
+            v = next(x for x in run.all if x.name == target)
+            _flip_about_up(run.rec, v.image_id, *_centre_and_up(run.rec, run.prompt.image_id))
+        return real_check(run, pairs, after, opts)
+
+    monkeypatch.setattr(m, "_evict_contradicted", ghost_then_check)
+    res = _run(scene, tmp_path / "run")
+    assert done == [target]
+    views = {v["name"]: v for v in res.report["views"]}
+    assert len(views[target]["evicted"]) == 1 and views[target]["evicted"][0]["after_registering"] == target
+    assert views[target]["status"] == "registered"
+    # (registered later than usual, another view may be placed off while the target is out, and be taken
+    # out in turn: every view taken out is back in the end)
+    assert all(v["status"] == "registered" for v in views.values() if "evicted" in v)
+    _, gt = scene
+    ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
+    ref = evaluate_poses(poses_of(full_run.reconstruction), _gt_poses(gt))
+    assert ev["registered"] == ref["registered"] and ev["rot_err_aligned_max"] < 2.0, ev["rot_err_aligned"]
+

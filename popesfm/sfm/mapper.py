@@ -41,7 +41,7 @@ import numpy as np
 from ..config import ModelConfig
 from ..io import ImageError, Intrinsics, image_size, intrinsics_prior, list_images, load_image, parse_intrinsics
 from ..io import save_mask
-from .consistency import load_verified_pairs, most_contradicted, pair_support
+from .consistency import VerifiedPair, contradicted, load_verified_pairs, most_contradicted, pair_support
 from .state import OutputLayout, atomic_write_json, read_report, write_model_atomic
 from .views import View
 
@@ -107,9 +107,10 @@ class MapperConfig:
     # with the other registered views are checked against the model's relative poses (Sampson distance <
     # pair_max_error); a view of which less than min_pair_consistency of them agree, with at least
     # contradiction_min_matches disagreeing, is taken out of the model (worst first, one at a time) and
-    # offered again: a ghost registered through mirror matches before its true neighbours were in, whose
-    # matches with them contradict it once they are.  The prompt and the bootstrap view are never taken
-    # out; a view at most max_evictions times (then it stays).  min_pair_consistency = 0: off.
+    # offered again once one more view it has verified matches with is registered: a ghost registered
+    # through mirror matches before its true neighbours were in, whose matches with them contradict it once
+    # they are.  The prompt and the bootstrap view are never taken out; a view taken out max_evictions times
+    # is not offered again (it fails, with that reason).  min_pair_consistency = 0: off.
     min_pair_consistency: float = 0.5
     contradiction_min_matches: int = 50
     max_evictions: int = 2
@@ -380,7 +381,9 @@ class _Run:
             "version": 1,
             "images_dir": str(Path(self.report["images_dir"]).resolve()),
             "prompt": {"name": self.prompt.name, "path": str(Path(self.prompt.path).resolve()),
-                       "status": self.prompt.status, "intrinsics": self.prompt.intrinsics_source},
+                       "status": self.prompt.status, "intrinsics": self.prompt.intrinsics_source,
+                       **({"pair_consistency": self.prompt.info["pair_consistency"]}
+                          if "pair_consistency" in self.prompt.info else {})},
             "views": [self.view_entry(v) for v in self.views] + self.report.get("unreadable", []),
             "totals": totals,
             "finished": finished,
@@ -831,6 +834,22 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
     t = time.time()
     pairs = load_verified_pairs(run.db) if mc.min_pair_consistency > 0 else []
     run.timed("consistency", t)
+    neighbours: dict[int, set[int]] = {}  # views each view has verified matches with
+    for pr in pairs:
+        neighbours.setdefault(pr.a, set()).add(pr.b)
+        neighbours.setdefault(pr.b, set()).add(pr.a)
+    # a view taken out waits until one more of its neighbours is registered (new evidence for PnP); one taken
+    # out max_evictions times is not offered again
+    waiting: dict[int, int] = {}  # view -> its registered neighbours when it was taken out
+
+    def registered_neighbours(iid: int) -> int:
+        return sum(1 for j in neighbours.get(iid, ()) if by_id[j].status == "registered")
+
+    def may_try(iid: int) -> bool:
+        v = by_id[iid]
+        return (v.status != "registered" and failures.get(iid, 0) < mc.max_reg_trials
+                and len(v.info.get("evicted", [])) < mc.max_evictions
+                and registered_neighbours(iid) > waiting.get(iid, -1))
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
@@ -862,8 +881,7 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
     while True:
         t = time.time()
         run.stage("next view")
-        nxt = [i for i in run.mapper.find_next_images(opts, False)
-               if by_id[i].status != "registered" and failures.get(i, 0) < mc.max_reg_trials]
+        nxt = [i for i in run.mapper.find_next_images(opts, False) if may_try(i)]
         registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
         fresh_completion.clear()
         if was_deferred:
@@ -875,7 +893,9 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
         v.status, v.reason = "registered", ""
         v.info.pop("vetoed", None)
         v.info["silhouette_agreement"] = round(agreement[registered_id], 4)
-        v.info["registration_order"] = int(run.rec.num_reg_images())
+        # the n-th registration of the run (the prompt and the bootstrap view are 1 and 2); a view taken out
+        # and registered again gets a new number
+        v.info["registration_order"] = 1 + max([2] + [x.info.get("registration_order", 0) for x in run.all])
         t = time.time()
         run.stage("triangulate", v.name)
         run.mapper.triangulate_image(tri, registered_id)
@@ -886,8 +906,8 @@ def _incremental(run: _Run, min_agreement: float | None = None, defer: bool = Tr
         run.mapper.complete_and_merge_tracks(tri)
         run.mapper.filter_points(opts)
         t = time.time()
-        for out in _evict_contradicted(run, pairs):
-            failures[out] = failures.get(out, 0) + 1
+        for out in _evict_contradicted(run, pairs, v.name, opts):  # not a failed trial: offered again later
+            waiting[out] = registered_neighbours(out)
         run.timed("consistency", t)
         since_global += 1
         if since_global >= mc.global_ba_every:
@@ -1031,28 +1051,39 @@ def _silhouette_agreement(run: _Run, v: View, cam_from_world: np.ndarray, camera
     return inside / max(int(np.sum(ok)) + int(np.sum(~front)), 1)
 
 
-def _evict_contradicted(run: _Run, pairs: list) -> list[int]:
+def _evict_contradicted(run: _Run, pairs: list[VerifiedPair], after: str, opts) -> list[int]:
     """Take the views whose verified matches mostly contradict the model out of it (worst first, support
-    recomputed after each), so they are offered again; returns their image ids (``mapper.min_pair_consistency``)."""
+    recomputed after each), so that they are offered again; returns their image ids
+    (``mapper.min_pair_consistency``; ``after``: the view whose registration preceded the check).
+
+    The prompt and the bootstrap view, which the model is built from, stay; when one of them is itself
+    contradicted, its pairs are left out of the others' support (they would blame its right neighbours).  After an eviction the IncrementalMapper is
+    renewed on the same model (COLMAP's per-camera registration counts are not updated by
+    ``deregister_frame`` alone) and the points are filtered again."""
+    import pycolmap
+
     mc = run.cfg.mapper
     if mc.min_pair_consistency <= 0 or not pairs:
         return []
     by_id = {v.image_id: v for v in run.all}
     boot = run.report.get("bootstrap", {}).get("view")
-    protected = {run.prompt.image_id} | {v.image_id for v in run.all
-                                         if v.name == boot or len(v.info.get("evicted", [])) >= mc.max_evictions}
+    protected = {run.prompt.image_id} | {v.image_id for v in run.all if v.name == boot}
     out = []
     while True:
         support = pair_support(run.rec, pairs, mc.pair_max_error)
+        stuck = {i for i in contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches)
+                 if i in protected}
+        if stuck:
+            support = pair_support(run.rec, pairs, mc.pair_max_error, exclude=stuck)
         iid = most_contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches, protected)
         if iid is None:
-            return out
+            break
         v, s = by_id[iid], support[iid]
         other, n_bad = s.worst()
-        entry = {"after": int(run.rec.num_reg_images()), "agreeing": s.consistent, "disagreeing": s.inconsistent,
+        entry = {"after_registering": after, "agreeing": s.agreeing, "disagreeing": s.disagreeing,
                  "worst_pair": by_id[other].name if other in by_id else "", "worst_pair_disagreeing": n_bad}
         log.info("%s: taken out of the model, %d of its %d verified matches with registered views disagree "
-                 "with it (%d with %s)", v.name, s.inconsistent, s.consistent + s.inconsistent, n_bad,
+                 "with it (%d with %s)", v.name, s.disagreeing, s.agreeing + s.disagreeing, n_bad,
                  entry["worst_pair"])
         run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
         v.status, v.reason = "detected", ""
@@ -1061,9 +1092,13 @@ def _evict_contradicted(run: _Run, pairs: list) -> list[int]:
         if v.info.pop("mask_completed", None) is not None:  # completed by the pose taken out: not kept
             _silhouette_file(run, v).unlink(missing_ok=True)
         v.info.setdefault("evicted", []).append(entry)
-        if len(v.info["evicted"]) >= mc.max_evictions:
-            protected.add(iid)
         out.append(iid)
+    if out:
+        run.mapper.end_reconstruction(False)
+        run.mapper = pycolmap.IncrementalMapper(run.cache)
+        run.mapper.begin_reconstruction(run.rec)
+        run.mapper.filter_points(opts)
+    return out
 
 
 def confident_first(candidates: Sequence[T], attempt: Callable[[T], float | None], undo: Callable[[T], None],
@@ -1352,6 +1387,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     for w in warnings:
         log.warning(w)
     run = _Run(layout, cfg, observer)
+    prev: dict = {}
     if resume and layout.report.is_file():
         prev = read_report(layout.root)
         run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
@@ -1402,6 +1438,15 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         for v in run.all:
             if rec.exists_image(v.image_id) and rec.image(v.image_id).has_pose:
                 v.status, v.reason = "registered", ""
+        # what the checks of the finished part decided: the bootstrap view (never taken out), each view's
+        # evictions (at most mapper.max_evictions in the whole run) and registration order
+        if "bootstrap" in prev:
+            run.report["bootstrap"] = prev["bootstrap"]
+        before = {e.get("name"): e for e in prev.get("views", []) if isinstance(e, dict)}
+        for v in run.views:
+            for key in ("evicted", "registration_order"):
+                if key in before.get(v.name, {}) and (key == "evicted" or v.status == "registered"):
+                    v.info[key] = before[v.name][key]
         resumed = True
         run.report["resumed"] = run.report.get("resumed", 0) + 1
     else:
@@ -1481,7 +1526,7 @@ def _record_pair_consistency(run: _Run) -> None:
     for v in run.all:
         s = support.get(v.image_id)
         if s is not None:
-            v.info["pair_consistency"] = [s.consistent, s.consistent + s.inconsistent]
+            v.info["pair_consistency"] = [s.agreeing, s.agreeing + s.disagreeing]
 
 
 def _finalise_failures(run: _Run) -> None:
@@ -1496,6 +1541,10 @@ def _finalise_failures(run: _Run) -> None:
             v.status, v.reason = "failed", "not reconstructed: " + run.report.get("bootstrap", {}).get("reason", "")
         else:
             v.status, v.reason = "failed", v.info.pop("vetoed", "") or _failure_reason(run, v)
+            if v.info.get("evicted"):
+                n = len(v.info["evicted"])
+                v.reason += (f" (registered {n} time{'s' if n > 1 else ''} before and taken out: its verified "
+                             f"matches contradicted that pose)")
             if v.info.get("retry_pairs"):
                 v.reason += f" (after the retry pass: matched to {v.info['retry_pairs']} more registered views)"
 
