@@ -132,6 +132,11 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
     res = _run(scene, out, resume=True)
     assert res.report["resumed"] == 1
     assert res.num_registered == full_run.num_registered
+    # what the finished part decided is kept: the bootstrap view (never taken out), the registration order
+    assert res.report["bootstrap"]["view"] == report["bootstrap"]["view"]
+    after = {v["name"]: v for v in res.report["views"]}
+    kept = {v["name"]: v["registration_order"] for v in report["views"] if "registration_order" in v}
+    assert kept and all(after[n].get("registration_order") == o for n, o in kept.items())
     ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
     assert ev["rot_err_aligned_max"] < 2.0
     # nothing was recomputed: matches are cached
