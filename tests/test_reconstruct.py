@@ -99,6 +99,10 @@ def test_outputs_and_report(scene, full_run):
     bas = report["bundle"]
     assert bas and all(b["final_rmse"] <= b["initial_rmse"] + 1e-9 for b in bas)
     assert any(b["final_rmse"] < b["initial_rmse"] for b in bas)
+    # the bootstrap's rotation is well determined here (no warning); an LM-O-like one would be warned about
+    chosen = next(e for e in report["bootstrap"]["tried"] if e["view"] == report["bootstrap"]["view"])
+    assert 0 < chosen["rot_sigma_deg"] < 1.0
+    assert not any(w.startswith("the bootstrap pair") for w in report["warnings"])
 
 
 def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, monkeypatch):
@@ -560,7 +564,10 @@ def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run,
         return real_check(run, pairs, after, opts)
 
     monkeypatch.setattr(m, "_evict_contradicted", ghost_then_check)
-    res = _run(scene, tmp_path / "run")
+    cfg = _fast_config()
+    cfg.mapper.bootstrap_warn_sigma_deg = 0.0  # (and the bootstrap warning, with its threshold at 0)
+    res = _run(scene, tmp_path / "run", cfg)
+    assert sum(w.startswith("the bootstrap pair (prompt, ") for w in res.report["warnings"]) == 1
     assert done == [target]
     views = {v["name"]: v for v in res.report["views"]}
     assert len(views[target]["evicted"]) == 1 and views[target]["evicted"][0]["after_registering"] == target

@@ -75,6 +75,10 @@ class MapperConfig:
     init_candidates: int = 5  # views tried for the bootstrap with the prompt
     init_min_points: int = 30  # triangulated points for a bootstrap to be accepted
     init_min_tri_angle: float = 1.0  # deg, median triangulation angle of the bootstrap
+    # a warning (report.json -> warnings) when the chosen bootstrap's rotation uncertainty (Gauss-Newton
+    # 1-sigma) exceeds this: 0.25-0.5 deg on DTU, lego and the synthetic scenes, 2-8 deg on LM-O objects
+    # of 50-120 px, whose models are mostly wrong (docs/benchmarks.md)
+    bootstrap_warn_sigma_deg: float = 2.0
     abs_pose_min_inliers: int = 30
     abs_pose_min_inlier_ratio: float = 0.25
     abs_pose_max_error: float = 8.0  # px
@@ -708,7 +712,8 @@ def _register_initial(run: _Run, pair_stats) -> bool:
         x0, x1 = kp0[corr[:, 0]], kp1[corr[:, 1]]
         tv = relative_pose(x0, x1, prompt.K, v.K, run.cfg.twoview)
         entry = {"view": v.name, "verified_matches": int(n_in), "status": "ok" if tv.ok else "failed",
-                 "reason": tv.reason, "inliers": int(tv.num_inliers), "model": tv.model}
+                 "reason": tv.reason, "inliers": int(tv.num_inliers), "model": tv.model,
+                 "rot_sigma_deg": round(float(tv.rot_sigma_deg), 3) if np.isfinite(tv.rot_sigma_deg) else None}
         if tv.ok and (tv.model == "rotation" or tv.t is None or np.linalg.norm(tv.t) < 1e-9):
             entry.update({"status": "failed", "reason": "no parallax (rotation-only pair)"})
         if entry["status"] != "ok":
@@ -758,6 +763,12 @@ def _register_initial(run: _Run, pair_stats) -> bool:
         return False
     _, run.rec, run.mapper, v, _ = best
     run.report["bootstrap"].update({"status": "ok", "view": v.name})
+    sigma = best[4].get("rot_sigma_deg")
+    if sigma is not None and sigma > mc.bootstrap_warn_sigma_deg:
+        msg = (f"the bootstrap pair (prompt, {v.name}) determines its rotation poorly (1-sigma {sigma:.1f} deg > "
+               f"{mc.bootstrap_warn_sigma_deg:g}): a small object or little shared surface; the poses may be wrong")
+        log.warning(msg)
+        run.report.setdefault("warnings", []).append(msg)
     prompt.status = "registered"
     v.status, v.reason = "registered", ""
     v.info["registered_as"] = "bootstrap"
@@ -1442,6 +1453,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         # evictions (at most mapper.max_evictions in the whole run) and registration order
         if "bootstrap" in prev:
             run.report["bootstrap"] = prev["bootstrap"]
+            run.report["warnings"] += [w for w in prev.get("warnings", []) if w.startswith("the bootstrap pair")]
         before = {e.get("name"): e for e in prev.get("views", []) if isinstance(e, dict)}
         for v in run.views:
             for key in ("evicted", "registration_order"):
