@@ -580,3 +580,33 @@ def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run,
     ref = evaluate_poses(poses_of(full_run.reconstruction), _gt_poses(gt))
     assert ev["registered"] == ref["registered"] and ev["rot_err_aligned_max"] < 2.0, ev["rot_err_aligned"]
 
+
+
+@pytest.mark.parametrize("first_attempt", ["vetoed", "doubtful"])
+def test_registration_trials_count_failures_only(scene, full_run, tmp_path, monkeypatch, first_attempt):
+    """The mapper's own trial count (mapper.max_reg_trials = 1 here): a vetoed first attempt uses up the
+    view's only trial, so the main loop does not offer it again and the retry pass registers it; a doubtful
+    pose that is put back (confident views first) is not a trial, so the main loop registers the view."""
+    import popesfm.sfm.mapper as m
+
+    order = {v["name"]: v.get("registration_order", 0) for v in full_run.report["views"]}
+    target = sorted((o, n) for n, o in order.items() if o)[len(order) // 3][1]
+    real_veto, seen = m._pose_veto, []
+
+    def first_attempt_spoiled(run, v, min_agreement):
+        if v.name == target and not seen:
+            seen.append(v.name)
+            if first_attempt == "vetoed":
+                return "vetoed by the test", 0.0
+            return "", 0.8  # passes the loose veto, below the confident agreement: put back
+        return real_veto(run, v, min_agreement)
+
+    monkeypatch.setattr(m, "_pose_veto", first_attempt_spoiled)
+    cfg = _fast_config()
+    cfg.mapper.max_reg_trials = 1
+    res = _run(scene, tmp_path / "run", cfg)
+    assert seen == [target]
+    views = {v["name"]: v for v in res.report["views"]}
+    assert views[target]["status"] == "registered"
+    in_retry = {n for r in res.report["retry"] for n in r["registered"]}
+    assert (target in in_retry) == (first_attempt == "vetoed")
