@@ -768,6 +768,7 @@ def _register_initial(run: _Run, pair_stats) -> bool:
         msg = (f"the bootstrap pair (prompt, {v.name}) determines its rotation poorly (1-sigma {sigma:.1f} deg > "
                f"{mc.bootstrap_warn_sigma_deg:g}): a small object or little shared surface; the poses may be wrong")
         log.warning(msg)
+        run.report["bootstrap"]["warning"] = msg
         run.report.setdefault("warnings", []).append(msg)
     prompt.status = "registered"
     v.status, v.reason = "registered", ""
@@ -1068,11 +1069,9 @@ def _evict_contradicted(run: _Run, pairs: list[VerifiedPair], after: str, opts) 
     (``mapper.min_pair_consistency``; ``after``: the view whose registration preceded the check).
 
     The prompt and the bootstrap view, which the model is built from, stay; when one of them is itself
-    contradicted, its pairs are left out of the others' support (they would blame its right neighbours).  After an eviction the IncrementalMapper is
-    renewed on the same model (COLMAP's per-camera registration counts are not updated by
-    ``deregister_frame`` alone) and the points are filtered again."""
-    import pycolmap
-
+    contradicted, its pairs are left out of the others' support (they would blame its right neighbours).
+    After an eviction the IncrementalMapper is renewed on the same model (COLMAP's per-camera registration
+    counts are not updated by ``deregister_frame`` alone) and the points are filtered again."""
     mc = run.cfg.mapper
     if mc.min_pair_consistency <= 0 or not pairs:
         return []
@@ -1106,10 +1105,18 @@ def _evict_contradicted(run: _Run, pairs: list[VerifiedPair], after: str, opts) 
         out.append(iid)
     if out:
         run.mapper.end_reconstruction(False)
-        run.mapper = pycolmap.IncrementalMapper(run.cache)
-        run.mapper.begin_reconstruction(run.rec)
+        _renew_mapper(run)
         run.mapper.filter_points(opts)
     return out
+
+
+def _renew_mapper(run: _Run) -> None:
+    """A fresh pycolmap ``IncrementalMapper`` on ``run.rec`` and ``run.cache`` (its registration bookkeeping
+    rebuilt from the model: after a resume, a new correspondence graph, or views taken out)."""
+    import pycolmap
+
+    run.mapper = pycolmap.IncrementalMapper(run.cache)
+    run.mapper.begin_reconstruction(run.rec)
 
 
 def confident_first(candidates: Sequence[T], attempt: Callable[[T], float | None], undo: Callable[[T], None],
@@ -1299,8 +1306,6 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
     correspondence graph, register again; repeat while views get added (``mapper.retry_*``)."""
     import json
 
-    import pycolmap
-
     from .matching import match_views
     from .state import atomic_write_json
 
@@ -1334,8 +1339,7 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
         run.mapper.end_reconstruction(False)  # drops the unregistered images; the next begin re-adds them
         _open_graph(run, db_path, cameras, pair_matches)
         _sync_keypoints(run.rec, run.db)
-        run.mapper = pycolmap.IncrementalMapper(run.cache)
-        run.mapper.begin_reconstruction(run.rec)
+        _renew_mapper(run)
         run.timed("verify", t)
         run.report["pairs"] = len(pair_matches)
         before = {v.name for v in run.views if v.status == "registered"}
@@ -1444,8 +1448,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         rec = pycolmap.Reconstruction(str(layout.sparse))
         run.rec = rec
         _sync_keypoints(rec, run.db)  # the database may hold more keypoints (retry pairs) than the checkpoint
-        run.mapper = pycolmap.IncrementalMapper(run.cache)
-        run.mapper.begin_reconstruction(rec)
+        _renew_mapper(run)
         for v in run.all:
             if rec.exists_image(v.image_id) and rec.image(v.image_id).has_pose:
                 v.status, v.reason = "registered", ""
@@ -1453,7 +1456,8 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         # evictions (at most mapper.max_evictions in the whole run) and registration order
         if "bootstrap" in prev:
             run.report["bootstrap"] = prev["bootstrap"]
-            run.report["warnings"] += [w for w in prev.get("warnings", []) if w.startswith("the bootstrap pair")]
+            if prev["bootstrap"].get("warning"):
+                run.report["warnings"].append(prev["bootstrap"]["warning"])
         before = {e.get("name"): e for e in prev.get("views", []) if isinstance(e, dict)}
         for v in run.views:
             for key in ("evicted", "registration_order"):
