@@ -51,6 +51,8 @@ def main() -> None:
     ap.add_argument("--matcher", default="xfeat")
     ap.add_argument("--min-right", type=int, default=30, help="GT-consistent inliers for a right pair")
     ap.add_argument("--no-prompt", action="store_true", help="pairs of the views only, without the prompt")
+    ap.add_argument("--rotations", type=int, default=None,
+                    help="in-plane rotation search angles (default: the mapper's mapper.rotation_search; 1 = upright)")
     ap.add_argument("--work", default="/tmp/popesfm_bench_pairs")
     ap.add_argument("--out", default=None, help="markdown report (default: WORK/SET_MATCHER.md)")
     args = ap.parse_args()
@@ -78,6 +80,7 @@ def main() -> None:
     names = sorted(s.gt) + ([] if args.no_prompt else ["prompt.png"])
     gt = dict(s.gt, **({} if args.no_prompt else {"prompt.png": s.prompt_gt}))
     mc = MapperConfig()
+    rotations = mc.rotation_search if args.rotations is None else args.rotations
     models = ReconstructConfig().models
     kp = models.max_keypoints if args.matcher == models.matcher else None
     matcher = build_matcher(args.matcher, **({"max_keypoints": kp} if kp else {}))
@@ -94,7 +97,8 @@ def main() -> None:
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
             R, t = relative_pose(gt[names[a]], gt[names[b]])  # X_b = R X_a + t
-            m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None)
+            m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None,
+                            rotations=rotations, rotation_gate=mc.rotation_gate_inliers)
             n_in = n_gt = 0
             est_err = None
             if len(m) >= 8:
@@ -111,10 +115,11 @@ def main() -> None:
                 if pose.R is not None:
                     est_err = rotation_angle_deg(pose.R @ R.T)
             rows.append({"a": names[a], "b": names[b], "gt_rotation": float(np.degrees(Rotation.from_matrix(R).magnitude())),
-                         "matches": len(m), "inliers": n_in, "gt_inliers": n_gt, "pose_error": est_err})
+                         "matches": len(m), "inliers": n_in, "gt_inliers": n_gt, "pose_error": est_err,
+                         "rotation": m.rotation})
             print(f"{names[a]} {names[b]} GT {rows[-1]['gt_rotation']:6.1f} deg  matches {len(m):4d}  "
                   f"inliers {n_in:4d}  agreeing with GT {n_gt:4d}  essential's rotation error "
-                  + ("-" if est_err is None else f"{est_err:.1f}"), flush=True)
+                  + ("-" if est_err is None else f"{est_err:.1f}") + f"  turned {m.rotation:.0f}", flush=True)
     secs = time.time() - t0
 
     def right(r):
@@ -125,7 +130,8 @@ def main() -> None:
 
     comps = _components(names, [(r["a"], r["b"]) for r in rows if right(r)])
     nearest = {n: min(r["gt_rotation"] for r in rows if n in (r["a"], r["b"])) for n in names}
-    lines = [f"## {s.name}: {len(names)} views, {len(rows)} pairs, matcher {args.matcher} ({secs:.0f} s)", "",
+    lines = [f"## {s.name}: {len(names)} views, {len(rows)} pairs, matcher {args.matcher}, rotation search "
+             f"{rotations} ({secs:.0f} s; {sum(r['rotation'] != 0 for r in rows)} pairs matched turned)", "",
              "| GT rotation | pairs | right | wrong (most inliers disagree with GT) |", "|---|---|---|---|"]
     for lo, hi in [(0, 40), (40, 50), (50, 60), (60, 90), (90, 181)]:
         r = [x for x in rows if lo <= x["gt_rotation"] < hi]
@@ -145,7 +151,8 @@ def main() -> None:
     out = Path(args.out) if args.out else Path(args.work) / f"{args.set}_{args.matcher}.md"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("\n".join(lines))
-    out.with_suffix(".json").write_text(json.dumps({"set": s.name, "matcher": args.matcher, "rows": rows,
+    out.with_suffix(".json").write_text(json.dumps({"set": s.name, "matcher": args.matcher, "rotations": rotations,
+                                                    "rows": rows,
                                                     "components": comps}, indent=1))
     print("\n".join(lines))
 

@@ -45,6 +45,9 @@ class Matches:
     kpts0: np.ndarray
     kpts1: np.ndarray
     confidence: np.ndarray
+    # degrees (counter-clockwise) by which image1 was turned to be matched (a rotation search found the
+    # pair at that angle; the keypoints are upright pixels all the same)
+    rotation: float = 0.0
 
     def __post_init__(self) -> None:
         self.kpts0 = np.asarray(self.kpts0, dtype=np.float64).reshape(-1, 2)
@@ -61,10 +64,10 @@ class Matches:
         return len(self.kpts0)
 
     def subset(self, keep: np.ndarray) -> "Matches":
-        return Matches(self.kpts0[keep], self.kpts1[keep], self.confidence[keep])
+        return Matches(self.kpts0[keep], self.kpts1[keep], self.confidence[keep], self.rotation)
 
     def swapped(self) -> "Matches":
-        return Matches(self.kpts1, self.kpts0, self.confidence)
+        return Matches(self.kpts1, self.kpts0, self.confidence, (-self.rotation) % 360.0)
 
     @staticmethod
     def empty() -> "Matches":

@@ -361,3 +361,91 @@ def test_features_of_an_image_are_extracted_once(pair, no_network, monkeypatch):
     m.feature_cache_size = 0
     m.match(img0, img1)
     assert len(calls) == 4
+
+
+# ---------------------------------------------------------------------------------------- in-plane rotation
+def test_rotation_canvas_maps_the_pixel_grid_exactly():
+    img = np.random.default_rng(0).integers(0, 255, (48, 80, 3)).astype(np.uint8)
+    for ang, k in ((90, 1), (180, 2), (270, 3)):  # counter-clockwise on screen = np.rot90
+        A, (w, h) = M.rotation_canvas(img.shape, ang)
+        assert np.array_equal(cv2.warpAffine(img, A, (w, h), flags=cv2.INTER_LINEAR), np.rot90(img, k))
+    A, (w, h) = M.rotation_canvas(img.shape, 90)
+    # COLMAP points: the top-left pixel's centre goes to the bottom-left, and back
+    p = np.array([[0.5, 0.5], [79.5, 47.5], [10.25, 20.75]])
+    q = M._affine_points(A, p)
+    assert np.allclose(q[:2], [[0.5, 79.5], [47.5, 0.5]])
+    assert np.allclose(M._affine_points(A, q, inverse=True), p)
+    # 45 degrees: a larger canvas (multiples of the divisor) that holds every corner of the image
+    A, (w, h) = M.rotation_canvas(img.shape, 45, divisor=32)
+    assert w % 32 == 0 and h % 32 == 0
+    corners = M._affine_points(A, np.array([[0, 0], [80, 0], [0, 48], [80, 48]], float))
+    assert (corners >= -1e-9).all() and (corners[:, 0] <= w + 1e-9).all() and (corners[:, 1] <= h + 1e-9).all()
+
+
+def _turned_pair():
+    img0 = np.ascontiguousarray(texture()[:224])  # 320 x 224
+    img1 = np.ascontiguousarray(np.rot90(img0, 1))  # turned 90 degrees counter-clockwise: 224 x 320
+    w = img0.shape[1]
+
+    def truth(p0):  # where a COLMAP point of img0 lies in img1
+        return np.stack([p0[:, 1], w - p0[:, 0]], axis=1)
+
+    return img0, img1, truth
+
+
+@pytest.mark.parametrize("name", ["xfeat", "lightglue-disk", "lightglue-aliked", "xfeat-star"])
+def test_a_turned_image_matches_at_its_angle(name, no_network):
+    """Turned back by ``rotation`` the pair matches as well as an upright one; upright it does not (the
+    learned descriptors are not rotation invariant). The sparse matchers keep image1's own upright
+    keypoints at any angle, so a view has one keypoint set whatever angle its pairs were matched at."""
+    img0, img1, truth = _turned_pair()
+    m = M.build_matcher(name, CPU, **SMALL)
+    right = m.match(img0, img1, rotation=270)
+    err = np.linalg.norm(truth(right.kpts0) - right.kpts1, axis=1)
+    # err is two detections apart: a keypoint of image0 and one of image1 (1-3 px for a turned image)
+    assert len(right) >= 100 and np.mean(err < 6.0) > 0.9, (len(right), np.median(err))
+    upright = m.match(img0, img1)
+    good_upright = int((np.linalg.norm(truth(upright.kpts0) - upright.kpts1, axis=1) < 6.0).sum())
+    assert good_upright < 0.5 * len(right)
+    if name != "xfeat-star":
+        import torch
+
+        r1, s1, _ = M.resize_for_matching(img1, SMALL["max_size"], SMALL["min_size"], m.info.divisor)
+        with torch.inference_mode():
+            own = m._extract(r1, None)[2] / s1  # image1's upright keypoints, as every upright pair has them
+        keys = {tuple(np.round(p, 6)) for p in own}
+        assert all(tuple(np.round(p, 6)) in keys for p in right.kpts1)
+        scores = m.rotation_scores(img0, img1, angles=[0, 90, 180, 270])
+        assert max(scores, key=scores.get) == 270.0 and scores[270.0] > 3 * max(scores[0.0], 10), scores
+
+
+def test_rotation_search_in_match_views(tmp_path, no_network, monkeypatch):
+    """A weak upright pair is searched over the angles and matched at the turned one (recorded in
+    ``Matches.rotation`` and in the cache); a strong upright pair is not searched; ``rotations=1`` is
+    upright only."""
+    from popesfm.sfm.matching import match_views
+    from popesfm.sfm.views import View
+
+    img0, img1, truth = _turned_pair()
+    views = []
+    for name, img in (("a.png", img0), ("b.png", img1), ("c.png", img0)):
+        cv2.imwrite(str(tmp_path / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        h, w = img.shape[:2]
+        views.append(View(name, tmp_path / name, w, h, np.array([[300.0, 0, w / 2], [0, 300.0, h / 2], [0, 0, 1]]),
+                          box=np.array([0.0, 0.0, w, h])))
+    m = M.build_matcher("xfeat", CPU, **SMALL)
+    up = match_views(m, views[0], views[1], 320, 1.0, True, None, rotations=1)
+    assert up.rotation == 0.0
+    cache = tmp_path / "cache"
+    got = match_views(m, views[0], views[1], 320, 1.0, True, cache, rotations=8, rotation_gate=100)
+    assert got.rotation == 270.0
+    err = np.linalg.norm(truth(got.kpts0) - got.kpts1, axis=1)
+    assert len(got) > 3 * max(len(up), 10) and np.mean(err < 6.0) > 0.9
+    again = match_views(None, views[0], views[1], 320, 1.0, True, cache, rotations=8)  # from the cache
+    assert again.rotation == 270.0 and np.array_equal(again.kpts1, got.kpts1)
+    asked = []
+    real = m.rotation_scores
+    monkeypatch.setattr(m, "rotation_scores", lambda *a: asked.append(list(a[-1])) or real(*a))
+    same = match_views(m, views[0], views[2], 320, 1.0, True, None, rotations=8, rotation_gate=100)
+    assert same.rotation == 0.0 and len(same) > 100
+    assert asked == [[0.0]]  # the upright score was high enough: no other angle was tried

@@ -228,18 +228,22 @@ def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browse
     assert "999.png" in text  # the per-view status list shows every view, the failed one too
 
 
-def test_retry_pass_registers_views_the_main_loop_left(scene, full_run, tmp_path):
-    """A sparse pair graph (one neighbour, no file-order neighbours) leaves views unregistered after the main
-    loop; the retry pass matches them to more registered views and registers them, correctly."""
+def test_retry_pass_registers_views_the_main_loop_left(scene, tmp_path):
+    """A sparse pair graph (one neighbour, no file-order neighbours, upright matching only: the rotation
+    search links the prompt to views whose top face it sees turned, and then every view registers at once)
+    leaves views unregistered after the main loop; the retry pass matches them to more registered views and
+    registers them, correctly."""
     _, gt = scene
     cfg = _fast_config()
     cfg.mapper.num_neighbors = 1
     cfg.mapper.sequential_neighbors = 0
+    cfg.mapper.rotation_search = 1
 
     def run(out, **kw):
         (out / "cache").mkdir(parents=True, exist_ok=True)
-        if not (out / "cache" / "matches").exists():  # the full run's matches (this test is about the mapper)
-            shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
+        first = tmp_path / "no_retry" / "cache" / "matches"
+        if not (out / "cache" / "matches").exists() and first.exists():  # the first run's matches
+            shutil.copytree(first, out / "cache" / "matches")
         return _run(scene, out, cfg, resume=True, **kw)
 
     cfg.mapper.retry_rounds = 0

@@ -44,6 +44,16 @@ remains, measured on synthetic homographies); OpenCV SIFT keypoints have centres
 one factor for both axes and padded (border replicated) to the sides a network needs; keypoints in the
 padding are dropped.
 
+In-plane rotation: ``match(..., rotation=deg)`` describes ``image1`` turned by ``deg`` (counter-clockwise,
+about its centre, onto a canvas that holds all of it: :func:`rotation_canvas`) and returns its keypoints in
+the upright image as always.  The sparse LightGlue backends (DISK, ALIKED, XFeat) keep ``image1``'s *upright*
+keypoints and only sample their descriptors in the turned image, so a view has one keypoint set whatever angle
+a pair was matched at (tracks chain exactly; the matched positions are then 1-3 px apart instead of <1 px, the
+detectors not being rotation-equivariant); the others match the turned image and map its keypoints back.
+``rotation_scores(image0, image1, mask0, mask1, angles)`` (sparse LightGlue backends) scores each angle
+cheaply, without LightGlue, so that only the best angle is matched in full
+(:func:`popesfm.sfm.matching.match_views`).
+
 Weights come only from :mod:`popesfm.models.weights` (never downloaded unless ``allow_download``); a missing
 file raises :class:`~popesfm.models.weights.MissingWeightsError`.  Models load lazily on first use, once per
 (backend, device, weight file), and are shared by every matcher built afterwards.  Inference runs under
@@ -67,6 +77,8 @@ from . import weights as _weights
 
 # Images whose extracted features each sparse matcher remembers (about 1 MB each at 4096 keypoints).
 FEATURE_CACHE_SIZE = 96
+# Keypoints per image that score an in-plane rotation (``rotation_scores``; 4x cheaper than all 2048)
+ROTATION_SCORE_KEYPOINTS = 1024
 
 __all__ = [
     "Matcher",
@@ -76,6 +88,7 @@ __all__ = [
     "BACKENDS",
     "clear_model_cache",
     "resize_for_matching",
+    "rotation_canvas",
 ]
 
 
@@ -91,8 +104,14 @@ class Matcher(Protocol):
         image1: np.ndarray,
         mask0: np.ndarray | None = None,
         mask1: np.ndarray | None = None,
+        rotation: float = 0.0,
     ) -> Matches:
-        """Match ``image0`` (H0, W0, 3) uint8 RGB to ``image1``; optional (H, W) bool masks restrict keypoints."""
+        """Match ``image0`` (H0, W0, 3) uint8 RGB to ``image1``; optional (H, W) bool masks restrict keypoints.
+
+        ``rotation`` (degrees, counter-clockwise on screen): ``image1`` is described turned by this angle
+        about its centre (see :func:`rotation_canvas`); the keypoints are returned in the upright image's
+        pixels as always.
+        """
         ...
 
 
@@ -342,6 +361,47 @@ def _check_image(image: np.ndarray, which: str) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------
 # Backends
 # ----------------------------------------------------------------------------------------------------
+def rotation_canvas(shape: tuple[int, ...], angle: float, divisor: int = 1) -> tuple[np.ndarray, tuple[int, int]]:
+    """The in-plane rotation of an (H, W) image by ``angle`` degrees (counter-clockwise on screen) about its
+    centre, onto a canvas that holds all of it: (2x3 affine in pixel-index coordinates, pixel centres at
+    integers, as ``cv2.warpAffine`` takes it; (width, height) of the canvas, multiples of ``divisor``).
+
+    Multiples of 90 degrees map the pixel grid onto itself exactly (no interpolation); other angles give a
+    larger canvas, so nothing of the image is cut off and its scale is unchanged.
+    """
+    h, w = shape[:2]
+    a = np.radians(float(angle) % 360.0)
+    c, s = np.cos(a), np.sin(a)
+    c, s = (round(c), round(s)) if abs(c * s) < 1e-9 else (c, s)  # exact for multiples of 90 degrees
+    d = max(1, int(divisor))
+    cw = int(np.ceil(abs(w * c) + abs(h * s) - 1e-6))
+    ch = int(np.ceil(abs(w * s) + abs(h * c) - 1e-6))
+    cw, ch = cw + (-cw % d), ch + (-ch % d)
+    # screen coordinates (y down): counter-clockwise on screen is x' = c x + s y, y' = -s x + c y
+    R = np.array([[c, s], [-s, c]], dtype=np.float64)
+    src_c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    dst_c = np.array([(cw - 1) / 2.0, (ch - 1) / 2.0])
+    return np.hstack([R, (dst_c - R @ src_c)[:, None]]), (cw, ch)
+
+
+def _affine_points(A: np.ndarray, pts: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """Apply the pixel-index affine ``A`` (or its inverse) to COLMAP points (pixel centres at +0.5)."""
+    if inverse:
+        A = cv2.invertAffineTransform(np.asarray(A, dtype=np.float64))
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 2) - 0.5
+    return p @ A[:, :2].T + A[:, 2] + 0.5
+
+
+def _rotate_image(image: np.ndarray, mask: np.ndarray | None, angle: float, divisor: int):
+    """(rotated image, rotated mask or None, affine A, canvas (w, h)); outside the image: black, mask False."""
+    A, (cw, ch) = rotation_canvas(image.shape, angle, divisor)
+    img = cv2.warpAffine(image, A, (cw, ch), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    # where the image is: its own mask (or all of it), rotated with the same map
+    m = np.ones(image.shape[:2], np.uint8) if mask is None else np.asarray(mask).astype(np.uint8)
+    m = cv2.warpAffine(m, A, (cw, ch), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    return img, m, A, (cw, ch)
+
+
 class _BaseMatcher:
     """Resizing, masks, coordinate mapping and device handling shared by every backend."""
 
@@ -404,8 +464,13 @@ class _BaseMatcher:
 
     # -- the public call ------------------------------------------------------------------------------
     def match(self, image0: np.ndarray, image1: np.ndarray,
-              mask0: np.ndarray | None = None, mask1: np.ndarray | None = None) -> Matches:
+              mask0: np.ndarray | None = None, mask1: np.ndarray | None = None,
+              rotation: float = 0.0) -> Matches:
         import torch
+
+        rotation = float(rotation) % 360.0
+        if not np.isfinite(rotation):
+            raise ValueError(f"rotation must be a finite angle in degrees, got {rotation!r}")
 
         image0 = _check_image(image0, "image0")
         image1 = _check_image(image1, "image1")
@@ -424,6 +489,8 @@ class _BaseMatcher:
             if (m0 is not None and not m0.any()) or (m1 is not None and not m1.any()):
                 return None
             with torch.inference_mode():
+                if rotation:
+                    return self._match_resized_rotated(r0, r1, m0, m1, rotation), s0, s1
                 return self._match_resized(r0, r1, m0, m1), s0, s1
 
         def shrink():  # this pair only: the next pair tries the full size again
@@ -454,6 +521,17 @@ class _BaseMatcher:
     def _match_resized(self, image0, image1, mask0, mask1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Match the resized images; return COLMAP keypoints in resized coordinates and confidences."""
         raise NotImplementedError
+
+    def _match_resized_rotated(self, image0, image1, mask0, mask1, rotation: float):
+        """:meth:`_match_resized` with ``image1`` turned by ``rotation`` degrees; keypoints of the upright image.
+
+        Generic version: the turned image is matched and its keypoints are mapped back, so they differ from
+        the upright image's own (as they already do per pair for the semi-dense backends).  The sparse
+        LightGlue backends override this to keep each image's upright keypoints (see there).
+        """
+        img, m, A, _ = _rotate_image(image1, mask1, rotation, self.info.divisor)
+        k0, k1, conf = self._match_resized(image0, img, mask0, m)
+        return k0, _affine_points(A, k1, inverse=True), conf
 
 
 class _LightGlueMatcher(_BaseMatcher):
@@ -511,6 +589,90 @@ class _LightGlueMatcher(_BaseMatcher):
         conf = out["scores"][0].float().cpu().numpy()
         return kc0[idx[:, 0]], kc1[idx[:, 1]], conf
 
+    # -- in-plane rotation: the upright keypoints, described in the turned image ------------------------
+    def _describe(self, image: np.ndarray, kpts):
+        """Descriptors of ``image`` at ``kpts`` ((N, 2) tensor, this backend's native pixel convention)."""
+        raise NotImplementedError
+
+    def _rotated_cached(self, image: np.ndarray, mask: np.ndarray | None, rotation: float):
+        """(upright keypoints native, descriptors sampled in the image turned by ``rotation``, their
+        positions in the turned canvas (native), COLMAP upright keypoints, canvas (w, h)); remembered like
+        :meth:`_extract_cached`.  The keypoints are the upright image's own, so a view keeps one set of
+        keypoints whatever angle a pair was matched at (tracks chain across pairs exactly)."""
+        import torch
+
+        from .segment import image_key
+
+        kn, _d, kc = self._extract_cached(image, mask)
+        key = None
+        if self.feature_cache_size > 0:
+            key = ("rot", round(rotation, 6), image_key(image),
+                   None if mask is None else image_key(np.ascontiguousarray(mask, dtype=bool)),
+                   self.device, self.max_keypoints, self.detection_threshold)
+            hit = self._features.get(key)
+            if hit is not None:
+                self._features.move_to_end(key)
+                return hit
+        img, _m, A, wh = _rotate_image(image, None, rotation, self.info.divisor)
+        pts = kn.detach().cpu().numpy().astype(np.float64).reshape(-1, 2)
+        pr = torch.from_numpy(pts @ A[:, :2].T + A[:, 2]).to(kn.device, torch.float32)  # native = index coords
+        desc = self._describe(img, pr) if len(pts) else torch.zeros((0, _d.shape[-1]), device=kn.device)
+        out = (kn, desc, pr, kc, wh)
+        if key is not None:
+            self._features[key] = out
+            while len(self._features) > self.feature_cache_size:
+                self._features.popitem(last=False)
+        return out
+
+    def _match_resized_rotated(self, image0, image1, mask0, mask1, rotation: float):
+        import torch
+
+        lg = self._lightglue()
+        with self._autocast():
+            kn0, d0, kc0 = self._extract_cached(image0, mask0)
+            _kn1, d1, pr1, kc1, (cw, ch) = self._rotated_cached(image1, mask1, rotation)
+        if len(kc0) == 0 or len(kc1) == 0:
+            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
+        lg.conf.filter_threshold = self.filter_threshold
+        lg.conf.mp = self.half
+        dev = kn0.device
+        s0 = torch.tensor([[image0.shape[1], image0.shape[0]]], device=dev, dtype=torch.float32)
+        s1 = torch.tensor([[cw, ch]], device=dev, dtype=torch.float32)
+        out = lg({"image0": {"keypoints": kn0[None].float(), "descriptors": d0[None], "image_size": s0},
+                  "image1": {"keypoints": pr1[None].float(), "descriptors": d1[None], "image_size": s1}})
+        idx = out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
+        conf = out["scores"][0].float().cpu().numpy()
+        return kc0[idx[:, 0]], kc1[idx[:, 1]], conf
+
+    def rotation_scores(self, image0: np.ndarray, image1: np.ndarray, mask0: np.ndarray | None = None,
+                        mask1: np.ndarray | None = None, angles=(0, 90, 180, 270)) -> dict[float, int]:
+        """How well ``image1`` turned by each of ``angles`` (degrees, counter-clockwise) matches ``image0``,
+        cheaply: mutual nearest neighbours of the descriptors (no LightGlue), then the inliers of a
+        fundamental matrix (OpenCV MAGSAC, 3 px in the resized images, 500 iterations), over the first
+        ``ROTATION_SCORE_KEYPOINTS`` keypoints of each image (XFeat returns its strongest first; DISK and
+        ALIKED in image order).  ``{angle: inliers}``; used to pick the angle worth a full :meth:`match`
+        (``popesfm.sfm.matching.match_views``)."""
+        import torch
+
+        image0 = _check_image(image0, "image0")
+        image1 = _check_image(image1, "image1")
+        lo = min(self.cfg.min_size, self.cfg.max_size)
+        r0, sc0, v0 = resize_for_matching(image0, self.cfg.max_size, lo, self.info.divisor)
+        r1, sc1, v1 = resize_for_matching(image1, self.cfg.max_size, lo, self.info.divisor)
+        m0, m1 = _prepare_mask(mask0, v0, r0.shape), _prepare_mask(mask1, v1, r1.shape)
+        out: dict[float, int] = {}
+        with torch.inference_mode(), self._autocast():
+            _kn0, d0, kc0 = self._extract_cached(r0, m0)
+            for ang in angles:
+                ang = float(ang) % 360.0
+                if ang:
+                    _kn1, d1, _pr, kc1, _wh = self._rotated_cached(r1, m1, ang)
+                else:
+                    _kn1, d1, kc1 = self._extract_cached(r1, m1)
+                n = ROTATION_SCORE_KEYPOINTS
+                out[ang] = _mnn_inliers(d0[:n], d1[:n], kc0[:n], kc1[:n])
+        return out
+
 
 class _DiskLightGlue(_LightGlueMatcher):
     features = "disk"
@@ -532,6 +694,14 @@ class _DiskLightGlue(_LightGlueMatcher):
         feats = kp.merge_with_descriptors(dense[0])
         kpts = feats.keypoints.float()  # integer pixel indices (x, y): pixel centres at integers
         return kpts, feats.descriptors, kpts.cpu().numpy().astype(np.float64) + 0.5
+
+    def _describe(self, image, kpts):
+        import torch.nn.functional as F
+
+        path = self.weight_paths["lightglue-disk/disk"]
+        disk = self._model("disk", lambda: _load_disk(path, self.device), path)
+        _heat, dense = disk.heatmap_and_dense_descriptors(self._to_tensor(image))
+        return F.normalize(_sample_dense(dense, kpts)[0], dim=-1)
 
 
 class _AlikedLightGlue(_LightGlueMatcher):
@@ -556,6 +726,18 @@ class _AlikedLightGlue(_LightGlueMatcher):
         kpts = kpts.float()  # sub-pixel (x, y), pixel centres at integers (align_corners=True)
         return kpts, desc, kpts.cpu().numpy().astype(np.float64) + 0.5
 
+    def _describe(self, image, kpts):
+        import torch
+
+        path = self.weight_paths["lightglue-aliked/aliked"]
+        aliked = self._model("aliked", lambda: _load_aliked(path, self.device), path)
+        x = self._to_tensor(image)
+        fmap, _score = aliked.extract_dense_map(x)
+        h, w = x.shape[-2:]
+        wh = torch.tensor([w - 1, h - 1], device=kpts.device, dtype=torch.float32)
+        desc, _offsets = aliked.desc_head(fmap, [kpts.float() / wh * 2.0 - 1.0])  # as ALIKED.forward does
+        return desc[0]
+
 
 class _XFeatLighterGlue(_LightGlueMatcher):
     features = "xfeat"
@@ -569,6 +751,17 @@ class _XFeatLighterGlue(_LightGlueMatcher):
         kpts, desc = _xfeat_sparse(xf, self._to_tensor(image), self.max_keypoints, self.detection_threshold,
                                    self._mask_tensor(mask))
         return kpts, desc, kpts.cpu().numpy().astype(np.float64) + 0.5
+
+    def _describe(self, image, kpts):
+        import torch.nn.functional as F
+
+        path = self.weight_paths["xfeat"]
+        xf = self._model("xfeat", lambda: _load_xfeat(path, self.device), path)
+        x = self._to_tensor(image)
+        _, _, H, W = x.shape
+        feats, _logits, _rel = xf.net(x)
+        feats = F.normalize(feats, dim=1)
+        return F.normalize(xf.interpolator(feats, kpts[None].float(), H=H, W=W)[0], dim=-1)  # as _xfeat_sparse
 
 
 def _xfeat_sparse(xf, x, top_k: int, threshold: float, mask=None):
@@ -605,6 +798,40 @@ def _xfeat_sparse(xf, x, top_k: int, threshold: float, mask=None):
         return torch.zeros((0, 2), device=x.device), torch.zeros((0, 64), device=x.device)
     desc = F.normalize(xf.interpolator(feats, kpts[None], H=H, W=W)[0], dim=-1)
     return kpts.float(), desc
+
+
+def _sample_dense(dense, kpts):
+    """Bilinear samples of a (1, D, H, W) map at (N, 2) pixel-index points (pixel centres at integers):
+    (1, N, D); exact at integer points."""
+    import torch.nn.functional as F
+
+    _, _, h, w = dense.shape
+    g = kpts.to(dense.dtype).clone()
+    g[:, 0] = g[:, 0] / max(w - 1, 1) * 2.0 - 1.0
+    g[:, 1] = g[:, 1] / max(h - 1, 1) * 2.0 - 1.0
+    return F.grid_sample(dense, g[None, None], mode="bilinear", align_corners=True)[0, :, 0].T[None]
+
+
+def _mnn_inliers(d0, d1, k0: np.ndarray, k1: np.ndarray) -> int:
+    """Fundamental-matrix inliers (MAGSAC, 3 px) among the mutual nearest neighbours of two descriptor sets
+    ((N, D) tensors; ``k0`` / ``k1`` their (N, 2) keypoints in pixels)."""
+    import torch
+
+    if len(d0) < 8 or len(d1) < 8:
+        return 0
+    sim = d0.float() @ d1.float().T
+    nn01, nn10 = sim.argmax(1), sim.argmax(0)
+    mutual = (nn10[nn01] == torch.arange(len(d0), device=sim.device)).cpu().numpy()
+    i0 = np.nonzero(mutual)[0]
+    if len(i0) < 8:
+        return 0
+    i1 = nn01.cpu().numpy()[i0]
+    try:
+        _F, inl = cv2.findFundamentalMat(np.asarray(k0, np.float64)[i0], np.asarray(k1, np.float64)[i1],
+                                         cv2.USAC_MAGSAC, 3.0, 0.999, 500)
+    except cv2.error:
+        return 0
+    return 0 if inl is None else int(inl.sum())
 
 
 class _XFeatStar(_BaseMatcher):

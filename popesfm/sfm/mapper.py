@@ -70,6 +70,12 @@ class MapperConfig:
     crop_size: int = 640  # longer side of the object crops the matcher sees
     crop_enlarge: float = 1.3  # crop = object box enlarged by this factor
     cell_size: float = 2.0  # keypoint quantisation cell (px) for track building
+    # In-plane rotation search (sfm.matching.match_views): unless the pair's cheap upright score reaches
+    # rotation_gate_inliers, one crop is also scored turned by every 360 / rotation_search degrees and the
+    # pair matched at the best angle (views from above, and an object's top face seen from different
+    # sides, differ by a turn of the image); 1 = upright only
+    rotation_search: int = 4
+    rotation_gate_inliers: int = 100
     min_pair_inliers: int = 15  # verified matches for a pair to enter the graph
     pair_max_error: float = 4.0  # px, two-view RANSAC threshold
     init_candidates: int = 5  # views tried for the bootstrap with the prompt
@@ -619,6 +625,7 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
 
     out = MatchStore(run.layout.cache, [v.name for v in run.all])  # on disk: only the keys in memory
     matcher = None
+    turned = 0
     for n, (i, j) in enumerate(pairs):
         a, b = run.all[i], run.all[j]
         t = time.time()
@@ -626,10 +633,14 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
         if not cached:
             run.stage(f"match {n + 1}/{len(pairs)}", b.name)
             matcher = matcher or run.matcher
-        out[(i, j)] = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
-                                  object_centric=not mc.use_background, cache_dir=run.layout.cache)
+        m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
+                        object_centric=not mc.use_background, cache_dir=run.layout.cache,
+                        rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers)
+        turned += m.rotation != 0
+        out[(i, j)] = m
         run.timed("match", t)
     run.report["pairs"] = len(pairs)
+    run.report["pairs_turned"] = int(turned)  # matched with one crop turned (the rotation search)
     return out
 
 
@@ -1326,8 +1337,11 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
             if not (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file():
                 run.stage(f"retry: match {n + 1}/{len(new)}", b.name)
                 matcher = matcher or run.matcher
-            pair_matches[(i, j)] = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
-                                               object_centric=not mc.use_background, cache_dir=run.layout.cache)
+            m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
+                            object_centric=not mc.use_background, cache_dir=run.layout.cache,
+                            rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers)
+            run.report["pairs_turned"] = run.report.get("pairs_turned", 0) + int(m.rotation != 0)
+            pair_matches[(i, j)] = m
             for k in (i, j):
                 if k in failed:
                     run.all[k].info["retry_pairs"] = run.all[k].info.get("retry_pairs", 0) + 1

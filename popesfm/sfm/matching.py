@@ -63,28 +63,74 @@ def _cache_file(cache_dir: Path, a: View, b: View) -> Path:
 
 
 def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, object_centric: bool,
-                cache_dir: Path | None = None) -> Matches:
-    """Match two views on their object crops (cached); returns full-image pixel coordinates."""
+                cache_dir: Path | None = None, rotations: int = 1, rotation_gate: int = 100) -> Matches:
+    """Match two views on their object crops (cached); returns full-image pixel coordinates.
+
+    ``rotations`` > 1 adds an in-plane rotation search: views of an object from above, or of its top face
+    from different sides, differ mostly by a turn of the image, which the learned descriptors do not
+    tolerate beyond ~30 degrees.  Each angle (every 360 / rotations degrees, ``b``'s crop turned) is first
+    scored cheaply (``matcher.rotation_scores``: mutual nearest descriptors + fundamental-matrix inliers):
+    an upright score of at least ``rotation_gate`` ends the search; otherwise, if the best angle scores
+    clearly above upright (>= 1.3x and +10), the pair is matched in full at that angle, and, when that
+    match has fewer than ``rotation_gate`` fundamental-matrix inliers or the upright score is at least
+    half of ``rotation_gate``, upright too, keeping the one with more inliers.  So a pair costs one full
+    match unless the scores are inconclusive (measured: 120 pairs of a 24-view scene took 127 full
+    matches).  The sparse matchers keep each view's upright keypoints whatever the angle, so tracks chain
+    across pairs exactly; ``Matches.rotation`` records the angle used.  Matchers without
+    ``rotation_scores`` (SIFT is rotation invariant; the semi-dense ones) match upright only.
+    """
     path = _cache_file(cache_dir, a, b) if cache_dir is not None else None
     if path is not None and path.is_file():
         try:
             d = np.load(path)
-            return Matches(d["kpts0"], d["kpts1"], d["confidence"])
+            rot = float(d["rotation"]) if "rotation" in d.files else 0.0
+            return Matches(d["kpts0"], d["kpts1"], d["confidence"], rot)
         except Exception:  # corrupt cache entry: recompute
             pass
     if object_centric:
         ca, cb = a.crop(crop_size, enlarge), b.crop(crop_size, enlarge)
-        m = matcher.match(ca.image, cb.image, ca.mask, cb.mask)
-        m = Matches(ca.to_full(m.kpts0), cb.to_full(m.kpts1), m.confidence)
+        best = 0.0
+        if rotations > 1 and hasattr(matcher, "rotation_scores"):
+            up = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, [0.0])[0.0]
+            if up < rotation_gate:
+                angles = [k * 360.0 / rotations for k in range(1, rotations)]
+                scores = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, angles)
+                cand = max(scores, key=lambda k: (scores[k], -k))
+                if scores[cand] >= max(1.3 * up, up + 10):
+                    best = cand
+        if best:
+            m = matcher.match(ca.image, cb.image, ca.mask, cb.mask, rotation=best)
+            m = Matches(m.kpts0, m.kpts1, m.confidence, best)
+            n = fundamental_inliers(m)
+            if n < rotation_gate or up >= rotation_gate / 2:  # weak turned, or upright not hopeless
+                mu = matcher.match(ca.image, cb.image, ca.mask, cb.mask)
+                if fundamental_inliers(mu) >= n:
+                    m = mu
+        else:
+            m = matcher.match(ca.image, cb.image, ca.mask, cb.mask)
+        m = Matches(ca.to_full(m.kpts0), cb.to_full(m.kpts1), m.confidence, m.rotation)
     else:
         m = matcher.match(a.load(), b.load())
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
-        np.savez(tmp, kpts0=m.kpts0, kpts1=m.kpts1, confidence=m.confidence)
+        np.savez(tmp, kpts0=m.kpts0, kpts1=m.kpts1, confidence=m.confidence, rotation=m.rotation)
         tmp.replace(path)
     release_memory()
     return m
+
+
+def fundamental_inliers(m: Matches, max_error: float = 4.0) -> int:
+    """Inliers of a fundamental matrix fitted to ``m`` (OpenCV MAGSAC, ``max_error`` px); 0 below 8 matches."""
+    import cv2
+
+    if len(m) < 8:
+        return 0
+    try:
+        _F, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, max_error, 0.999, 2000)
+    except cv2.error:
+        return 0
+    return 0 if inl is None else int(inl.sum())
 
 
 def release_memory() -> None:
@@ -143,7 +189,8 @@ class MatchStore(MutableMapping):
         if key in self._mem:
             return self._mem[key]
         with np.load(self._file(key)) as d:
-            return Matches(d["kpts0"], d["kpts1"], d["confidence"])
+            return Matches(d["kpts0"], d["kpts1"], d["confidence"],
+                           float(d["rotation"]) if "rotation" in d.files else 0.0)
 
     def __delitem__(self, key: tuple[int, int]) -> None:
         del self._keys[(int(key[0]), int(key[1]))]
