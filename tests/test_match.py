@@ -449,3 +449,15 @@ def test_rotation_search_in_match_views(tmp_path, no_network, monkeypatch):
     same = match_views(m, views[0], views[2], 320, 1.0, True, None, rotations=8, rotation_gate=100)
     assert same.rotation == 0.0 and len(same) > 100
     assert asked == [[0.0]]  # the upright score was high enough: no other angle was tried
+
+
+@pytest.mark.parametrize("name", ["lightglue-disk", "xfeat"])
+def test_rotation_scores_see_the_whole_image(name, no_network):
+    """The score uses a subset of the keypoints: the strongest where the extractor sorts them (XFeat), spread
+    over the image where it lists them in image order (DISK), so that a half-turned image, whose top is the
+    other's bottom, still scores highest at 180 degrees."""
+    img0 = np.ascontiguousarray(texture(512, 384))
+    img1 = np.ascontiguousarray(img0[::-1, ::-1])  # turned 180 degrees
+    m = M.build_matcher(name, CPU, max_size=512, min_size=256, max_keypoints=2048)
+    scores = m.rotation_scores(img0, img1, angles=[0, 90, 180, 270])
+    assert max(scores, key=scores.get) == 180.0 and scores[180.0] > 3 * max(scores[0.0], 10), scores

@@ -77,7 +77,7 @@ from . import weights as _weights
 
 # Images whose extracted features each sparse matcher remembers (about 1 MB each at 4096 keypoints).
 FEATURE_CACHE_SIZE = 96
-# Keypoints per image that score an in-plane rotation (``rotation_scores``; 4x cheaper than all 2048)
+# Keypoints per image that score an in-plane rotation (``rotation_scores``; 4x cheaper than 2048)
 ROTATION_SCORE_KEYPOINTS = 1024
 
 __all__ = [
@@ -644,13 +644,25 @@ class _LightGlueMatcher(_BaseMatcher):
         conf = out["scores"][0].float().cpu().numpy()
         return kc0[idx[:, 0]], kc1[idx[:, 1]], conf
 
+    keypoints_best_first = True  # the extractor returns its keypoints strongest first (else in image order)
+
+    def _score_subset(self, n: int):
+        """Indices of the ``ROTATION_SCORE_KEYPOINTS`` keypoints that score a rotation: the strongest when the
+        extractor sorts them, else spread evenly over the list (image order: over the whole image)."""
+        k = ROTATION_SCORE_KEYPOINTS
+        if n <= k:
+            return slice(None)
+        if self.keypoints_best_first:
+            return slice(0, k)
+        return np.linspace(0, n - 1, k).round().astype(np.int64)
+
     def rotation_scores(self, image0: np.ndarray, image1: np.ndarray, mask0: np.ndarray | None = None,
                         mask1: np.ndarray | None = None, angles=(0, 90, 180, 270)) -> dict[float, int]:
         """How well ``image1`` turned by each of ``angles`` (degrees, counter-clockwise) matches ``image0``,
         cheaply: mutual nearest neighbours of the descriptors (no LightGlue), then the inliers of a
-        fundamental matrix (OpenCV MAGSAC, 3 px in the resized images, 500 iterations), over the first
-        ``ROTATION_SCORE_KEYPOINTS`` keypoints of each image (XFeat returns its strongest first; DISK and
-        ALIKED in image order).  ``{angle: inliers}``; used to pick the angle worth a full :meth:`match`
+        fundamental matrix (OpenCV MAGSAC, 3 px in the resized images, 500 iterations), over
+        ``ROTATION_SCORE_KEYPOINTS`` keypoints of each image (the strongest where the extractor sorts them:
+        XFeat, ALIKED's top-k mode; else spread evenly over them: DISK).  ``{angle: inliers}``; used to pick the angle worth a full :meth:`match`
         (``popesfm.sfm.matching.match_views``)."""
         import torch
 
@@ -669,14 +681,15 @@ class _LightGlueMatcher(_BaseMatcher):
                     _kn1, d1, _pr, kc1, _wh = self._rotated_cached(r1, m1, ang)
                 else:
                     _kn1, d1, kc1 = self._extract_cached(r1, m1)
-                n = ROTATION_SCORE_KEYPOINTS
-                out[ang] = _mnn_inliers(d0[:n], d1[:n], kc0[:n], kc1[:n])
+                s0, s1 = self._score_subset(len(kc0)), self._score_subset(len(kc1))
+                out[ang] = _mnn_inliers(d0[s0], d1[s1], kc0[s0], kc1[s1])
         return out
 
 
 class _DiskLightGlue(_LightGlueMatcher):
     features = "disk"
     lightglue_key = "lightglue-disk/lightglue"
+    keypoints_best_first = False  # kornia's heatmap_to_keypoints: image (raster) order
 
     def _extract(self, image, mask):
         import torch
@@ -707,6 +720,10 @@ class _DiskLightGlue(_LightGlueMatcher):
 class _AlikedLightGlue(_LightGlueMatcher):
     features = "aliked"
     lightglue_key = "lightglue-aliked/lightglue"
+
+    @property
+    def keypoints_best_first(self) -> bool:  # DKD's top-k mode sorts them; its threshold mode does not
+        return self.detection_threshold <= 0
 
     def _extract(self, image, mask):
         path = self.weight_paths["lightglue-aliked/aliked"]

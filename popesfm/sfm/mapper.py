@@ -73,7 +73,7 @@ class MapperConfig:
     # In-plane rotation search (sfm.matching.match_views): unless the pair's cheap upright score reaches
     # rotation_gate_inliers, one crop is also scored turned by every 360 / rotation_search degrees and the
     # pair matched at the best angle (views from above, and an object's top face seen from different
-    # sides, differ by a turn of the image); 1 = upright only
+    # sides, differ by a turn of the image); 1 = upright only; object crops only (not with use_background)
     rotation_search: int = 4
     rotation_gate_inliers: int = 100
     min_pair_inliers: int = 15  # verified matches for a pair to enter the graph

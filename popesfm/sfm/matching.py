@@ -77,7 +77,8 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
     match unless the scores are inconclusive (measured: 120 pairs of a 24-view scene took 127 full
     matches).  The sparse matchers keep each view's upright keypoints whatever the angle, so tracks chain
     across pairs exactly; ``Matches.rotation`` records the angle used.  Matchers without
-    ``rotation_scores`` (SIFT is rotation invariant; the semi-dense ones) match upright only.
+    ``rotation_scores`` (SIFT is rotation invariant; the semi-dense ones) match upright only, and so does
+    every pair without ``object_centric`` (``mapper.use_background``: whole images).
     """
     path = _cache_file(cache_dir, a, b) if cache_dir is not None else None
     if path is not None and path.is_file():
@@ -91,13 +92,20 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
         ca, cb = a.crop(crop_size, enlarge), b.crop(crop_size, enlarge)
         best = 0.0
         if rotations > 1 and hasattr(matcher, "rotation_scores"):
-            up = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, [0.0])[0.0]
-            if up < rotation_gate:
-                angles = [k * 360.0 / rotations for k in range(1, rotations)]
-                scores = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, angles)
-                cand = max(scores, key=lambda k: (scores[k], -k))
-                if scores[cand] >= max(1.3 * up, up + 10):
-                    best = cand
+            try:
+                up = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, [0.0])[0.0]
+                if up < rotation_gate:
+                    angles = [k * 360.0 / rotations for k in range(1, rotations)]
+                    scores = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, angles)
+                    cand = max(scores, key=lambda k: (scores[k], -k))
+                    if scores[cand] >= max(1.3 * up, up + 10):
+                        best = cand
+            except RuntimeError as exc:  # e.g. out of GPU memory while scoring: this pair upright only
+                import logging
+
+                logging.getLogger(__name__).warning("rotation search skipped for %s - %s: %s", a.name, b.name,
+                                                    str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                best = 0.0
         if best:
             m = matcher.match(ca.image, cb.image, ca.mask, cb.mask, rotation=best)
             m = Matches(m.kpts0, m.kpts1, m.confidence, best)
