@@ -317,14 +317,9 @@ def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarra
 
 def _f_inliers(m: Matches, error_px: float) -> int:
     """Matches consistent with one fundamental matrix (MAGSAC++, seeded); 0 for fewer than 8 matches."""
-    if len(m) < 8:
-        return 0
-    cv2.setRNGSeed(0)
-    try:
-        F, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, float(error_px), 0.999, 2000)
-    except cv2.error:
-        return 0
-    return 0 if inl is None else int(inl.sum())
+    from .geometry.twoview import fundamental_inliers
+
+    return fundamental_inliers(m.kpts0, m.kpts1, error_px)
 
 
 class Detector:

@@ -549,23 +549,28 @@ class _LightGlueMatcher(_BaseMatcher):
         """Return (kpts (N,2) native convention tensor, descs (N,D) tensor, kpts COLMAP numpy)."""
         raise NotImplementedError
 
-    def _extract_cached(self, image: np.ndarray, mask: np.ndarray | None):
-        """:meth:`_extract`, remembered for the last ``feature_cache_size`` (image, mask) pairs."""
+    def _remembered(self, tag: tuple, image: np.ndarray, mask: np.ndarray | None, compute: Callable[[], Any]):
+        """``compute()``, remembered in the LRU of the last ``feature_cache_size`` results, keyed by ``tag``, the
+        pixels, the mask and the extraction settings."""
         if self.feature_cache_size <= 0:
-            return self._extract(image, mask)
+            return compute()
         from .segment import image_key
 
-        key = (image_key(image), None if mask is None else image_key(np.ascontiguousarray(mask, dtype=bool)),
-               self.device, self.max_keypoints, self.detection_threshold)
+        key = tag + (image_key(image), None if mask is None else image_key(np.ascontiguousarray(mask, dtype=bool)),
+                     self.device, self.max_keypoints, self.detection_threshold)
         hit = self._features.get(key)
         if hit is not None:
             self._features.move_to_end(key)
             return hit
-        out = self._extract(image, mask)
+        out = compute()
         self._features[key] = out
         while len(self._features) > self.feature_cache_size:
             self._features.popitem(last=False)
         return out
+
+    def _extract_cached(self, image: np.ndarray, mask: np.ndarray | None):
+        """:meth:`_extract`, remembered for the last ``feature_cache_size`` (image, mask) pairs."""
+        return self._remembered((), image, mask, lambda: self._extract(image, mask))
 
     def _match_resized(self, image0, image1, mask0, mask1):
         import torch
@@ -601,28 +606,16 @@ class _LightGlueMatcher(_BaseMatcher):
         keypoints whatever angle a pair was matched at (tracks chain across pairs exactly)."""
         import torch
 
-        from .segment import image_key
+        kn, d, kc = self._extract_cached(image, mask)
 
-        kn, _d, kc = self._extract_cached(image, mask)
-        key = None
-        if self.feature_cache_size > 0:
-            key = ("rot", round(rotation, 6), image_key(image),
-                   None if mask is None else image_key(np.ascontiguousarray(mask, dtype=bool)),
-                   self.device, self.max_keypoints, self.detection_threshold)
-            hit = self._features.get(key)
-            if hit is not None:
-                self._features.move_to_end(key)
-                return hit
-        img, _m, A, wh = _rotate_image(image, None, rotation, self.info.divisor)
-        pts = kn.detach().cpu().numpy().astype(np.float64).reshape(-1, 2)
-        pr = torch.from_numpy(pts @ A[:, :2].T + A[:, 2]).to(kn.device, torch.float32)  # native = index coords
-        desc = self._describe(img, pr) if len(pts) else torch.zeros((0, _d.shape[-1]), device=kn.device)
-        out = (kn, desc, pr, kc, wh)
-        if key is not None:
-            self._features[key] = out
-            while len(self._features) > self.feature_cache_size:
-                self._features.popitem(last=False)
-        return out
+        def compute():
+            img, _m, A, wh = _rotate_image(image, None, rotation, self.info.divisor)
+            pts = kn.detach().cpu().numpy().astype(np.float64).reshape(-1, 2)
+            pr = torch.from_numpy(pts @ A[:, :2].T + A[:, 2]).to(kn.device, torch.float32)  # native = index coords
+            desc = self._describe(img, pr) if len(pts) else torch.zeros((0, d.shape[-1]), device=kn.device)
+            return kn, desc, pr, kc, wh
+
+        return self._remembered(("rot", round(rotation, 6)), image, mask, compute)
 
     def _match_resized_rotated(self, image0, image1, mask0, mask1, rotation: float):
         import torch
@@ -843,12 +836,9 @@ def _mnn_inliers(d0, d1, k0: np.ndarray, k1: np.ndarray) -> int:
     if len(i0) < 8:
         return 0
     i1 = nn01.cpu().numpy()[i0]
-    try:
-        _F, inl = cv2.findFundamentalMat(np.asarray(k0, np.float64)[i0], np.asarray(k1, np.float64)[i1],
-                                         cv2.USAC_MAGSAC, 3.0, 0.999, 500)
-    except cv2.error:
-        return 0
-    return 0 if inl is None else int(inl.sum())
+    from ..geometry.twoview import fundamental_inliers
+
+    return fundamental_inliers(np.asarray(k0, np.float64)[i0], np.asarray(k1, np.float64)[i1], 3.0, max_iters=500)
 
 
 class _XFeatStar(_BaseMatcher):

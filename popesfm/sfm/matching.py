@@ -83,9 +83,7 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
     path = _cache_file(cache_dir, a, b) if cache_dir is not None else None
     if path is not None and path.is_file():
         try:
-            d = np.load(path)
-            rot = float(d["rotation"]) if "rotation" in d.files else 0.0
-            return Matches(d["kpts0"], d["kpts1"], d["confidence"], rot)
+            return _load_matches(path)
         except Exception:  # corrupt cache entry: recompute
             pass
     if object_centric:
@@ -129,16 +127,17 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
 
 
 def fundamental_inliers(m: Matches, max_error: float = 4.0) -> int:
-    """Inliers of a fundamental matrix fitted to ``m`` (OpenCV MAGSAC, ``max_error`` px); 0 below 8 matches."""
-    import cv2
+    """Inliers of a fundamental matrix fitted to ``m`` (``geometry.twoview.fundamental_inliers``)."""
+    from ..geometry.twoview import fundamental_inliers as f_inliers
 
-    if len(m) < 8:
-        return 0
-    try:
-        _F, inl = cv2.findFundamentalMat(m.kpts0, m.kpts1, cv2.USAC_MAGSAC, max_error, 0.999, 2000)
-    except cv2.error:
-        return 0
-    return 0 if inl is None else int(inl.sum())
+    return f_inliers(m.kpts0, m.kpts1, max_error)
+
+
+def _load_matches(path: Path) -> Matches:
+    """A pair's cache file (``kpts0``, ``kpts1``, ``confidence`` and, since the rotation search, ``rotation``)."""
+    with np.load(path) as d:
+        rot = float(d["rotation"]) if "rotation" in d.files else 0.0
+        return Matches(d["kpts0"], d["kpts1"], d["confidence"], rot)
 
 
 def release_memory() -> None:
@@ -196,9 +195,7 @@ class MatchStore(MutableMapping):
             raise KeyError(key)
         if key in self._mem:
             return self._mem[key]
-        with np.load(self._file(key)) as d:
-            return Matches(d["kpts0"], d["kpts1"], d["confidence"],
-                           float(d["rotation"]) if "rotation" in d.files else 0.0)
+        return _load_matches(self._file(key))
 
     def __delitem__(self, key: tuple[int, int]) -> None:
         del self._keys[(int(key[0]), int(key[1]))]
