@@ -121,9 +121,13 @@ class MapperConfig:
     # through mirror matches before its true neighbours were in, whose matches with them contradict it once
     # they are.  The prompt and the bootstrap view are never taken out; a view taken out max_evictions times
     # is not offered again (it fails, with that reason).  min_pair_consistency = 0: off.
+    # The vote can also take out a *right* pose while its mirror pairs outnumber its true neighbours
+    # registered so far, and a true neighbour may itself wait for this view (lego-ring's r_050 and r_067:
+    # the right pose wins at the fourth offer, once r_067 is in).  Each offer needs one more registered
+    # neighbour, so max_evictions is only the safety net against two views taking each other out in turn.
     min_pair_consistency: float = 0.5
     contradiction_min_matches: int = 50
-    max_evictions: int = 2
+    max_evictions: int = 5
     # Before a veto, a mask that misses part of the object (SAM proposed one face of it) is completed: SAM,
     # prompted with the box of the model's points as the pose projects them and with the mask's own
     # interior, segments the view again; the pose is kept if the old mask lies inside the projected points'
