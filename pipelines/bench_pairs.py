@@ -98,7 +98,8 @@ def main() -> None:
         for b in range(a + 1, len(names)):
             R, t = relative_pose(gt[names[a]], gt[names[b]])  # X_b = R X_a + t
             m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None,
-                            rotations=rotations, rotation_gate=mc.rotation_gate_inliers)
+                            rotations=rotations, rotation_gate=mc.rotation_gate_inliers,
+                            rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
             n_in = n_gt = 0
             est_err = None
             if len(m) >= 8:

@@ -147,6 +147,28 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
     assert len(list((out / "cache" / "matches").glob("*.npz"))) == res.report["pairs"]
 
 
+def test_resume_with_other_matching_settings_is_refused(scene, full_run, tmp_path):
+    """The cache (detections, matches, keypoint ids) belongs to the settings it was made with: a --resume with
+    other ones would mix old and new results silently, so it stops with a one-line reason; the same settings
+    resume (here: a finished run, nothing left to do)."""
+    out = tmp_path / "run"
+    shutil.copytree(full_run.out_dir, out)
+    settings = json.loads((out / "cache" / "settings.json").read_text())
+    assert settings["mapper"]["crop_size"] == 512 and settings["masks"].endswith("masks")
+    cfg = _fast_config()
+    cfg.mapper.crop_size = 640
+    with pytest.raises(ReconstructError, match=r"other settings \(mapper.crop_size 512 -> 640\)") as exc:
+        _run(scene, out, cfg, resume=True)
+    assert exc.value.code == 2 and "\n" not in str(exc.value)
+    cfg = _fast_config()
+    cfg.models.matcher = "lightglue-disk"
+    with pytest.raises(ReconstructError, match="models.matcher 'xfeat' -> 'lightglue-disk'"):
+        _run(scene, out, cfg, resume=True)
+    assert json.loads((out / "cache" / "settings.json").read_text()) == settings  # the record is kept
+    res = _run(scene, out, resume=True)
+    assert res.num_registered == full_run.num_registered
+
+
 def test_view_without_the_object_gets_a_reason(full_run):
     entry = next(v for v in full_run.report["views"] if v["name"] == "999.png")
     assert entry["status"] == "failed"

@@ -76,6 +76,8 @@ class MapperConfig:
     # sides, differ by a turn of the image); 1 = upright only; object crops only (not with use_background)
     rotation_search: int = 4
     rotation_gate_inliers: int = 100
+    rotation_gain_ratio: float = 1.3  # a turned angle is matched in full when its score is >= ratio x upright
+    rotation_gain_margin: float = 10.0  # ... and >= upright + margin
     min_pair_inliers: int = 15  # verified matches for a pair to enter the graph
     pair_max_error: float = 4.0  # px, two-view RANSAC threshold
     init_candidates: int = 5  # views tried for the bootstrap with the prompt
@@ -639,7 +641,8 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
             matcher = matcher or run.matcher
         m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
                         object_centric=not mc.use_background, cache_dir=run.layout.cache,
-                        rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers)
+                        rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers,
+                        rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
         turned += m.rotation != 0
         out[(i, j)] = m
         run.timed("match", t)
@@ -1343,7 +1346,8 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
                 matcher = matcher or run.matcher
             m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
                             object_centric=not mc.use_background, cache_dir=run.layout.cache,
-                            rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers)
+                            rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers,
+                            rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
             run.report["pairs_turned"] = run.report.get("pairs_turned", 0) + int(m.rotation != 0)
             pair_matches[(i, j)] = m
             for k in (i, j):
@@ -1417,6 +1421,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
                                f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
     warnings = _input_warnings(p, views, prompt_intrinsics)
     layout = _prepare_out(Path(out), resume, overwrite)
+    _check_cache_settings(layout, _cache_settings(cfg, masks, intrinsics, prompt_intrinsics), resume)
     for w in warnings:
         log.warning(w)
     run = _Run(layout, cfg, observer)
@@ -1581,6 +1586,57 @@ def _finalise_failures(run: _Run) -> None:
                              f"matches contradicted that pose)")
             if v.info.get("retry_pairs"):
                 v.reason += f" (after the retry pass: matched to {v.info['retry_pairs']} more registered views)"
+
+
+# what the files of cache/ (detections, masks, descriptors, matches, the database's keypoint ids) and the
+# checkpointed model's cameras were computed with: a resume with other values would mix the two
+_CACHE_MAPPER_KEYS = ("crop_size", "crop_enlarge", "cell_size", "rotation_search", "rotation_gate_inliers",
+                      "rotation_gain_ratio", "rotation_gain_margin", "use_background", "max_image_side",
+                      "blank_std", "camera_model")
+_CACHE_MODEL_SKIP = ("device", "weights", "allow_download", "half")  # how a model runs, not what it computes
+
+
+def _cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None) -> dict:
+    """The settings the cached results of an output folder depend on (``cache/settings.json``)."""
+    c = _config_dict(cfg)
+    return {"models": {k: v for k, v in c["models"].items() if k not in _CACHE_MODEL_SKIP},
+            "detect": c["detect"] if masks is None else None,
+            "mapper": {k: c["mapper"][k] for k in _CACHE_MAPPER_KEYS},
+            "masks": str(Path(masks).resolve()) if masks is not None else None,
+            "intrinsics": intrinsics, "prompt_intrinsics": prompt_intrinsics}
+
+
+def _settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _settings_differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} {a!r} -> {b!r}")
+    return out
+
+
+def _check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) -> None:
+    """Refuse a ``--resume`` whose settings differ from those the folder's cache was made with (its
+    detections and matches would be mixed with new ones, silently); else record them."""
+    import json
+
+    path = layout.cache / "settings.json"
+    settings = json.loads(json.dumps(settings, default=str))  # as it reads back (tuples -> lists)
+    if resume and path.is_file():
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = None
+        if isinstance(old, dict):
+            diff = _settings_differences(old, settings)
+            if diff:
+                raise ReconstructError(
+                    f"--resume: {layout.root} was made with other settings ({'; '.join(diff[:3])}"
+                    f"{'; ...' if len(diff) > 3 else ''}); its cached detections and matches belong to those: "
+                    f"resume with the same settings, or start again with --overwrite", code=2)
+    atomic_write_json(path, settings)
 
 
 def _config_dict(cfg: ReconstructConfig) -> dict:

@@ -63,7 +63,8 @@ def _cache_file(cache_dir: Path, a: View, b: View) -> Path:
 
 
 def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, object_centric: bool,
-                cache_dir: Path | None = None, rotations: int = 1, rotation_gate: int = 100) -> Matches:
+                cache_dir: Path | None = None, rotations: int = 1, rotation_gate: int = 100,
+                rotation_gain: tuple[float, float] = (1.3, 10.0)) -> Matches:
     """Match two views on their object crops (cached); returns full-image pixel coordinates.
 
     ``rotations`` > 1 adds an in-plane rotation search: views of an object from above, or of its top face
@@ -71,7 +72,8 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
     tolerate beyond ~30 degrees.  Each angle (every 360 / rotations degrees, ``b``'s crop turned) is first
     scored cheaply (``matcher.rotation_scores``: mutual nearest descriptors + fundamental-matrix inliers):
     an upright score of at least ``rotation_gate`` ends the search; otherwise, if the best angle scores
-    clearly above upright (>= 1.3x and +10), the pair is matched in full at that angle, and, when that
+    clearly above upright (``rotation_gain`` = (ratio, margin): >= ratio x and + margin), the pair is
+    matched in full at that angle, and, when that
     match has fewer than ``rotation_gate`` fundamental-matrix inliers or the upright score is at least
     half of ``rotation_gate``, upright too, keeping the one with more inliers.  So a pair costs one full
     match unless the scores are inconclusive (measured: 120 pairs of a 24-view scene took 127 full
@@ -96,7 +98,7 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
                     angles = [k * 360.0 / rotations for k in range(1, rotations)]
                     scores = matcher.rotation_scores(ca.image, cb.image, ca.mask, cb.mask, angles)
                     cand = max(scores, key=lambda k: (scores[k], -k))
-                    if scores[cand] >= max(1.3 * up, up + 10):
+                    if scores[cand] >= max(rotation_gain[0] * up, up + rotation_gain[1]):
                         best = cand
             except RuntimeError as exc:  # e.g. out of GPU memory while scoring: this pair upright only
                 import logging
