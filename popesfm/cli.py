@@ -277,6 +277,16 @@ def _first_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
+def _finished(out: Path) -> bool:
+    """Whether ``out`` holds a finished reconstruction (its report says so)."""
+    import json
+
+    try:
+        return bool(json.loads((Path(out) / "report.json").read_text()).get("finished"))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 def _print_summary(report: dict, out) -> None:
     t = report.get("totals", {})
     click.echo(f"registered {t.get('registered', 0)}/{t.get('views', 0)} views + prompt, "
@@ -327,7 +337,16 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     recon = root / "recon"
     live = None
     resume = recon.is_dir() and any(recon.iterdir())  # continue (or reuse) what an earlier demo left
-    if (recon / "report.json").is_file() and json.loads((recon / "report.json").read_text()).get("finished"):
+    overwrite = False
+    if resume and not _finished(recon):
+        from .sfm.mapper import cache_settings, resume_refusal
+        from .sfm.state import OutputLayout
+
+        why = resume_refusal(OutputLayout(recon), cache_settings(cfg, None, fmt(K), fmt(pK)))
+        if why:  # an interrupted demo with other options: start its reconstruction again
+            click.echo(f"{why}: reconstructing again")
+            resume, overwrite = False, True
+    if _finished(recon):
         click.echo(f"reusing the finished reconstruction in {recon} (delete it to run again)")
         from .sfm.state import load_output
 
@@ -339,7 +358,7 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
             live = LiveViewer(port=port)
         try:
             res = reconstruct(scene / "images", scene / "prompt.png", recon, cfg, intrinsics=fmt(K),
-                              prompt_intrinsics=fmt(pK), resume=resume,
+                              prompt_intrinsics=fmt(pK), resume=resume, overwrite=overwrite,
                               observer=CompositeObserver(ProgressObserver(), live))
         except ReconstructError as exc:
             raise UserError(str(exc), code=EXIT_FAILURE) from None

@@ -164,9 +164,39 @@ def test_resume_with_other_matching_settings_is_refused(scene, full_run, tmp_pat
     cfg.models.matcher = "lightglue-disk"
     with pytest.raises(ReconstructError, match="models.matcher 'xfeat' -> 'lightglue-disk'"):
         _run(scene, out, cfg, resume=True)
+    cfg = _fast_config()
+    cfg.mapper.num_neighbors = 5  # another pair list: other keypoint ids in the rebuilt database
+    with pytest.raises(ReconstructError, match="mapper.num_neighbors 3 -> 5"):
+        _run(scene, out, cfg, resume=True)
     assert json.loads((out / "cache" / "settings.json").read_text()) == settings  # the record is kept
     res = _run(scene, out, resume=True)
     assert res.num_registered == full_run.num_registered
+
+
+def test_resume_refusal_needs_a_cache_and_compares_shared_keys(tmp_path):
+    from popesfm.sfm.mapper import cache_settings, resume_refusal
+    from popesfm.sfm.state import OutputLayout
+
+    layout = OutputLayout(tmp_path / "out")
+    (layout.cache / "matches").mkdir(parents=True)
+    made = cache_settings(_fast_config(), None, "500,500,320,240", None)
+    (layout.cache / "settings.json").write_text(json.dumps(made, default=str))
+    other = _fast_config()
+    other.models.matcher = "lightglue-disk"
+    now = cache_settings(other, None, "500.0, 500, 320.0,240", None)  # the same intrinsics, written otherwise
+    assert resume_refusal(layout, now) == ""  # nothing cached yet: nothing to mix
+    np.savez(layout.cache / "matches" / "a__b.npz", kpts0=np.zeros((0, 2)))
+    why = resume_refusal(layout, now)
+    assert why.endswith("belong to those") and "models.matcher 'xfeat' -> 'lightglue-disk'" in why
+    assert "intrinsics" not in why
+    older = json.loads(json.dumps(made, default=str))
+    del older["mapper"]["rotation_gain_ratio"]  # a key an older version did not record: not compared
+    (layout.cache / "settings.json").write_text(json.dumps(older, default=str))
+    assert resume_refusal(layout, cache_settings(_fast_config(), None, "500,500,320,240", None)) == ""
+    # a folder from before settings.json: its report's config is compared
+    (layout.cache / "settings.json").unlink()
+    layout.report.write_text(json.dumps({"config": {"models": {"matcher": "xfeat"}, "mapper": {"crop_size": 640}}}))
+    assert "mapper.crop_size 640 -> 512" in resume_refusal(layout, made)
 
 
 def test_view_without_the_object_gets_a_reason(full_run):

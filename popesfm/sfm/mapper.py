@@ -1421,7 +1421,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
                                f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
     warnings = _input_warnings(p, views, prompt_intrinsics)
     layout = _prepare_out(Path(out), resume, overwrite)
-    _check_cache_settings(layout, _cache_settings(cfg, masks, intrinsics, prompt_intrinsics), resume)
+    _check_cache_settings(layout, cache_settings(cfg, masks, intrinsics, prompt_intrinsics), resume)
     for w in warnings:
         log.warning(w)
     run = _Run(layout, cfg, observer)
@@ -1588,33 +1588,75 @@ def _finalise_failures(run: _Run) -> None:
                 v.reason += f" (after the retry pass: matched to {v.info['retry_pairs']} more registered views)"
 
 
-# what the files of cache/ (detections, masks, descriptors, matches, the database's keypoint ids) and the
-# checkpointed model's cameras were computed with: a resume with other values would mix the two
-_CACHE_MAPPER_KEYS = ("crop_size", "crop_enlarge", "cell_size", "rotation_search", "rotation_gate_inliers",
-                      "rotation_gain_ratio", "rotation_gain_margin", "use_background", "max_image_side",
-                      "blank_std", "camera_model")
+# what the files of cache/ (detections, masks, descriptors, matches, the database's keypoint ids: they follow
+# the pair list, so the pair selection too) and the checkpointed model's cameras were computed with: a resume
+# with other values would mix the two
+_CACHE_MAPPER_KEYS = ("num_neighbors", "sequential_neighbors", "crop_size", "crop_enlarge", "cell_size",
+                      "rotation_search", "rotation_gate_inliers", "rotation_gain_ratio", "rotation_gain_margin",
+                      "use_background", "blank_std", "camera_model")
 _CACHE_MODEL_SKIP = ("device", "weights", "allow_download", "half")  # how a model runs, not what it computes
+_DETECTOR_ONLY_MODEL_KEYS = ("segmenter", "encoder_canvas")
 
 
-def _cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None) -> dict:
-    """The settings the cached results of an output folder depend on (``cache/settings.json``)."""
+def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None) -> dict:
+    """The settings the cached results of an output folder depend on (``cache/settings.json``); not the
+    input files themselves (the image folder, the prompt)."""
     c = _config_dict(cfg)
-    return {"models": {k: v for k, v in c["models"].items() if k not in _CACHE_MODEL_SKIP},
-            "detect": c["detect"] if masks is None else None,
-            "mapper": {k: c["mapper"][k] for k in _CACHE_MAPPER_KEYS},
+    skip = _CACHE_MODEL_SKIP + (_DETECTOR_ONLY_MODEL_KEYS if masks is not None else ())
+    mapper = {k: c["mapper"][k] for k in _CACHE_MAPPER_KEYS}
+    if masks is None:
+        mapper["max_image_side"] = c["mapper"]["max_image_side"]  # the detector's input size
+
+    def numbers(text: str | None):
+        return None if text is None else [round(float(x), 6) for x in str(text).split(",")]
+
+    return {"models": {k: v for k, v in c["models"].items() if k not in skip},
+            "detect": c["detect"] if masks is None else "(--masks given)",
+            "mapper": mapper,
             "masks": str(Path(masks).resolve()) if masks is not None else None,
-            "intrinsics": intrinsics, "prompt_intrinsics": prompt_intrinsics}
+            "intrinsics": numbers(intrinsics), "prompt_intrinsics": numbers(prompt_intrinsics)}
 
 
 def _settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """``"key old -> new"`` for each setting recorded on both sides that differs (a key only one side has,
+    e.g. one a later version added, is not compared)."""
     out = []
-    for k in sorted(set(old) | set(new)):
-        a, b = old.get(k), new.get(k)
+    for k in sorted(set(old) & set(new)):
+        a, b = old[k], new[k]
         if isinstance(a, dict) and isinstance(b, dict):
             out += _settings_differences(a, b, f"{prefix}{k}.")
         elif a != b:
-            out.append(f"{prefix}{k} {a!r} -> {b!r}")
+            show = [x if not isinstance(x, dict) else "(the detector's settings)" for x in (a, b)]
+            out.append(f"{prefix}{k} {show[0]!r} -> {show[1]!r}")
     return out
+
+
+def resume_refusal(layout: OutputLayout, settings: dict) -> str:
+    """Why ``layout``'s cache cannot be resumed with ``settings`` (the first differences from the settings it
+    was made with: ``cache/settings.json``, else the ``config`` of an older folder's ``report.json``), or
+    "" when it can (also when nothing is cached yet)."""
+    import json
+
+    cached = any(any((layout.cache / d).glob("*.npz")) for d in ("detections", "matches"))
+    if not cached:
+        return ""
+    old = None
+    path = layout.cache / "settings.json"
+    try:
+        if path.is_file():
+            old = json.loads(path.read_text())
+        elif layout.report.is_file():  # a folder from before settings.json: its report's config
+            old = {k: v for k, v in json.loads(layout.report.read_text()).get("config", {}).items()
+                   if k in ("models", "mapper")}
+    except (OSError, ValueError):
+        old = None
+    if not isinstance(old, dict):
+        return ""
+    diff = _settings_differences(old, json.loads(json.dumps(settings, default=str)))
+    if not diff:
+        return ""
+    return (f"{layout.root} was made with other settings ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
+            f"its cached detections and matches belong to those")
 
 
 def _check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) -> None:
@@ -1622,21 +1664,12 @@ def _check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) ->
     detections and matches would be mixed with new ones, silently); else record them."""
     import json
 
-    path = layout.cache / "settings.json"
-    settings = json.loads(json.dumps(settings, default=str))  # as it reads back (tuples -> lists)
-    if resume and path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, ValueError):
-            old = None
-        if isinstance(old, dict):
-            diff = _settings_differences(old, settings)
-            if diff:
-                raise ReconstructError(
-                    f"--resume: {layout.root} was made with other settings ({'; '.join(diff[:3])}"
-                    f"{'; ...' if len(diff) > 3 else ''}); its cached detections and matches belong to those: "
-                    f"resume with the same settings, or start again with --overwrite", code=2)
-    atomic_write_json(path, settings)
+    if resume:
+        why = resume_refusal(layout, settings)
+        if why:
+            raise ReconstructError(f"--resume: {why}: resume with the same settings, or start again with "
+                                   f"--overwrite", code=2)
+    atomic_write_json(layout.cache / "settings.json", json.loads(json.dumps(settings, default=str)))
 
 
 def _config_dict(cfg: ReconstructConfig) -> dict:

@@ -72,10 +72,10 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
     tolerate beyond ~30 degrees.  Each angle (every 360 / rotations degrees, ``b``'s crop turned) is first
     scored cheaply (``matcher.rotation_scores``: mutual nearest descriptors + fundamental-matrix inliers):
     an upright score of at least ``rotation_gate`` ends the search; otherwise, if the best angle scores
-    clearly above upright (``rotation_gain`` = (ratio, margin): >= ratio x and + margin), the pair is
-    matched in full at that angle, and, when that
-    match has fewer than ``rotation_gate`` fundamental-matrix inliers or the upright score is at least
-    half of ``rotation_gate``, upright too, keeping the one with more inliers.  So a pair costs one full
+    clearly above upright (``rotation_gain`` = (ratio, margin): >= ratio x upright and >= upright + margin),
+    the pair is matched in full at that angle, and, when that match has fewer than ``rotation_gate``
+    fundamental-matrix inliers or the upright score is at least half of ``rotation_gate``, upright too,
+    keeping the one with more inliers.  So a pair costs one full
     match unless the scores are inconclusive (measured: 120 pairs of a 24-view scene took 127 full
     matches).  The sparse matchers keep each view's upright keypoints whatever the angle, so tracks chain
     across pairs exactly; ``Matches.rotation`` records the angle used.  Matchers without
