@@ -61,6 +61,25 @@ def _coerce(value: str, current: Any) -> Any:
     return value
 
 
+def check_fields(obj: Any, ranges: dict[str, tuple[float | None, float | None]] | None = None,
+                 choices: dict[str, tuple[str, ...]] | None = None) -> None:
+    """Raise ``ValueError`` (one line) for a field of ``obj`` outside its inclusive ``(low, high)`` range
+    (None: open) or not among its ``choices``; a config's ``check()`` (run by :func:`apply_overrides`)."""
+    for name, (lo, hi) in (ranges or {}).items():
+        v = getattr(obj, name)
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+        if not ok or (lo is not None and v < lo) or (hi is not None and v > hi):
+            if hi is None and lo is not None and 0 < lo < 1e-3:  # a tiny bound stands for "> 0"
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+            want = (f"between {lo:g} and {hi:g}" if lo is not None and hi is not None else
+                    f"at least {lo:g}" if lo is not None else f"at most {hi:g}")
+            raise ValueError(f"{name} must be a number {want}, got {v!r}")
+    for name, allowed in (choices or {}).items():
+        v = getattr(obj, name)
+        if v not in allowed:
+            raise ValueError(f"unknown {name} {v!r}; choose one of {', '.join(allowed)}")
+
+
 def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:
     """Apply ``["section.key=value", ...]`` to a (nested) dataclass config in place and return it.
 

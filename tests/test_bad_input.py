@@ -73,6 +73,8 @@ def _setup(kind, root: Path, images: Path, prompt: Path):
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--resume", "--overwrite"]
     if kind == "unknown config key":
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--set", "mapper.nope=1"]
+    if kind.startswith("bad config value "):  # "bad config value mapper.cell_size=-1"
+        return [str(images), "--prompt", str(prompt), "--out", str(out), "--set", kind.split()[-1]]
     if kind == "invalid prompt intrinsics":
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--prompt-intrinsics", "1,2"]
     if kind == "truncated prompt":
@@ -124,6 +126,15 @@ CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expect
     ("existing output folder", "exists and is not empty", 2, None),
     ("resume and overwrite", "exclude each other", 2, None),
     ("unknown config key", "unknown config key", 2, None),
+    # values no stage can use: a one-line reason before any work (they used to end in a traceback or a
+    # misleading failure deep inside the run)
+    ("bad config value mapper.cell_size=-1", "bad value for 'mapper.cell_size': cell_size must be a number at least 0",
+     2, None),
+    ("bad config value mapper.crop_enlarge=0", "crop_enlarge must be a number at least 1", 2, None),
+    ("bad config value mapper.crop_size=0", "crop_size must be a number at least 32", 2, None),
+    ("bad config value mapper.camera_model=FOO", "unknown camera_model 'FOO'", 2, None),
+    ("bad config value bundle.huber_px=-1", "huber_px must be a positive number", 2, None),
+    ("bad config value twoview.confidence=2", "confidence must be a number between 0 and 1", 2, None),
     ("single view", "need at least 2 views", 2, None),
     ("duplicate images only", "duplicate of 000.png", 2, None),
     ("missing masks folder", "--masks", 2, None),

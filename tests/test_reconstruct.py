@@ -173,6 +173,14 @@ def test_resume_with_other_matching_settings_is_refused(scene, full_run, tmp_pat
     assert res.num_registered == full_run.num_registered
 
 
+def test_a_bad_configuration_is_refused_before_any_work(scene, tmp_path):
+    cfg = _fast_config()
+    cfg.mapper.num_neighbors = -1  # set in Python, not through --set: reconstruct checks it too
+    with pytest.raises(ReconstructError, match=r"^bad configuration: mapper: num_neighbors must be a number at least 0") as exc:
+        _run(scene, tmp_path / "out", cfg)
+    assert exc.value.code == 2 and not (tmp_path / "out").exists()
+
+
 def test_resume_refusal_needs_a_cache_and_compares_shared_keys(tmp_path):
     from popesfm.sfm.mapper import cache_settings, resume_refusal
     from popesfm.sfm.state import OutputLayout

@@ -98,6 +98,18 @@ class BundleConfig:
     refine_points: bool = True
     min_track_length: int = 2  # points with fewer usable observations in the problem are held constant (>= 2)
     gauge_sigma: float = 1e-7
+
+    def check(self) -> None:
+        """Raise ValueError (one line) for a value GTSAM cannot use."""
+        from ..config import check_fields
+
+        check_fields(self, {"sigma_px": (1e-9, None), "huber_px": (1e-9, None), "max_iterations": (1, None),
+                            "relative_error_tol": (0.0, None), "absolute_error_tol": (0.0, None),
+                            "lambda_initial": (0.0, None), "lambda_factor": (1.0, None), "min_track_length": (2, None),
+                            "gauge_sigma": (1e-15, None)},
+                     {"ordering": ("COLAMD", "METIS", "SCHUR"),
+                      "linear_solver": ("MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR", "SEQUENTIAL_CHOLESKY",
+                                        "SEQUENTIAL_QR", "CHOLMOD")})
     verbose: bool = False
 
 

@@ -67,6 +67,17 @@ class TwoViewConfig:
     bootstrap_fraction: float = 0.8  # ... each holding this share of them
     max_rot_spread_deg: float = float("inf")  # fail when the median bootstrap rotation deviates more than this
 
+    def check(self) -> None:
+        """Raise ValueError (one line) for a value the estimators cannot use."""
+        from ..config import check_fields
+
+        check_fields(self, {"max_error_px": (1e-9, None), "confidence": (0.0, 1.0), "max_iters": (1, None),
+                            "min_iters": (0, None), "min_tri_angle_deg": (0.0, 180.0), "max_rot_inlier_ratio": (0.0, None),
+                            "max_h_inlier_ratio": (0.0, None), "min_matches": (0, None), "min_inliers": (0, None),
+                            "min_inlier_ratio": (0.0, 1.0), "max_rot_sigma_deg": (0.0, None), "bootstrap": (0, None),
+                            "bootstrap_fraction": (1e-3, 1.0), "max_rot_spread_deg": (0.0, None)},
+                     {"estimator": ("magsac", "ransac", "pycolmap")})
+
 
 @dataclass
 class TwoViewResult:

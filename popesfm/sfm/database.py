@@ -24,6 +24,9 @@ class PairStats:
     config: int
 
 
+CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")  # those make_camera builds
+
+
 def make_camera(model: str, width: int, height: int, K: np.ndarray, camera_id: int):
     """A pycolmap camera of ``model`` from a pinhole K (COLMAP pixel convention), distortion zero."""
     import pycolmap

@@ -145,6 +145,26 @@ class MapperConfig:
     max_image_side: int = 1600
     blank_std: float = 2.0  # a view whose grey-level standard deviation is below this is a blank frame
 
+    def check(self) -> None:
+        """Raise ValueError (one line) for a value the mapper cannot use."""
+        from ..config import check_fields
+        from .database import CAMERA_MODELS
+
+        unit = (0.0, 1.0)
+        check_fields(self, {
+            "num_neighbors": (0, None), "sequential_neighbors": (0, None), "crop_size": (32, None),
+            "crop_enlarge": (1.0, None), "cell_size": (0.0, None), "rotation_search": (1, 360),
+            "rotation_gate_inliers": (0, None), "rotation_gain_ratio": (0.0, None),
+            "min_pair_inliers": (1, None), "pair_max_error": (1e-6, None), "init_candidates": (1, None),
+            "init_min_points": (1, None), "init_min_tri_angle": (0.0, 180.0), "bootstrap_warn_sigma_deg": (0.0, None),
+            "abs_pose_min_inliers": (4, None), "abs_pose_min_inlier_ratio": unit, "abs_pose_max_error": (1e-6, None),
+            "filter_max_reproj_error": (1e-6, None), "filter_min_tri_angle": (0.0, 180.0), "local_ba_images": (1, None),
+            "global_ba_every": (1, None), "max_reg_trials": (1, None), "retry_rounds": (0, None),
+            "retry_neighbors": (0, None), "min_silhouette_agreement": unit, "retry_min_silhouette_agreement": unit,
+            "confident_silhouette_agreement": unit, "defer_candidates": (0, None), "min_pair_consistency": unit,
+            "contradiction_min_matches": (0, None), "max_evictions": (0, None), "max_image_side": (64, None),
+            "blank_std": (0.0, None)}, {"camera_model": CAMERA_MODELS})
+
 
 @dataclass
 class ReconstructConfig:
@@ -160,6 +180,16 @@ class ReconstructConfig:
     detect: Any = None  # popesfm.detect.DetectConfig (filled lazily)
     bundle: Any = None  # popesfm.geometry.bundle.BundleConfig (filled lazily)
     twoview: Any = None  # popesfm.geometry.twoview.TwoViewConfig (filled lazily)
+
+    def check(self) -> None:
+        """Raise ValueError (one line, naming the section) for a value no stage can use."""
+        for name in ("models", "detect", "mapper", "bundle", "twoview"):
+            check = getattr(getattr(self, name), "check", None)
+            if callable(check):
+                try:
+                    check()
+                except ValueError as exc:
+                    raise ValueError(f"{name}: {exc}") from None
 
     def __post_init__(self) -> None:
         if self.detect is None:
@@ -1405,6 +1435,10 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     ``cam_from_world`` with the prompt camera at the identity.
     """
     cfg = config or ReconstructConfig()
+    try:
+        cfg.check()
+    except ValueError as exc:
+        raise ReconstructError(f"bad configuration: {exc}", code=2) from None
     images, prompt = Path(images), Path(prompt)
     try:  # inputs first: a bad input never leaves an output folder behind
         p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
