@@ -97,9 +97,7 @@ def main() -> None:
     for a in range(len(names)):
         for b in range(a + 1, len(names)):
             R, t = relative_pose(gt[names[a]], gt[names[b]])  # X_b = R X_a + t
-            m = match_views(matcher, views[a], views[b], mc.crop_size, mc.crop_enlarge, True, None,
-                            rotations=rotations, rotation_gate=mc.rotation_gate_inliers,
-                            rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
+            m = match_views(matcher, views[a], views[b], cache_dir=None, **dict(mc.match_options(), rotations=rotations))
             n_in = n_gt = 0
             est_err = None
             if len(m) >= 8:

@@ -98,6 +98,7 @@ class BundleConfig:
     refine_points: bool = True
     min_track_length: int = 2  # points with fewer usable observations in the problem are held constant (>= 2)
     gauge_sigma: float = 1e-7
+    verbose: bool = False
 
     def check(self) -> None:
         """Raise ValueError (one line) for a value GTSAM cannot use."""
@@ -110,7 +111,6 @@ class BundleConfig:
                      {"ordering": ("COLAMD", "METIS", "SCHUR"),
                       "linear_solver": ("MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR", "SEQUENTIAL_CHOLESKY",
                                         "SEQUENTIAL_QR", "CHOLMOD")})
-    verbose: bool = False
 
 
 @dataclass

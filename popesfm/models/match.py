@@ -572,27 +572,32 @@ class _LightGlueMatcher(_BaseMatcher):
         """:meth:`_extract`, remembered for the last ``feature_cache_size`` (image, mask) pairs."""
         return self._remembered((), image, mask, lambda: self._extract(image, mask))
 
-    def _match_resized(self, image0, image1, mask0, mask1):
+    def _glue(self, kn0, d0, wh0: tuple[int, int], kc0, kn1, d1, wh1: tuple[int, int], kc1):
+        """LightGlue between two feature sets (native keypoints, descriptors, image (w, h), COLMAP keypoints):
+        the matched COLMAP keypoints of each side and the confidences."""
         import torch
 
         lg = self._lightglue()
-        with self._autocast():
-            kn0, d0, kc0 = self._extract_cached(image0, mask0)
-            kn1, d1, kc1 = self._extract_cached(image1, mask1)
         if len(kc0) == 0 or len(kc1) == 0:
             return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
         lg.conf.filter_threshold = self.filter_threshold
         lg.conf.mp = self.half
         dev = kn0.device
 
-        def size(img):
-            return torch.tensor([[img.shape[1], img.shape[0]]], device=dev, dtype=torch.float32)
+        def size(wh):
+            return torch.tensor([[wh[0], wh[1]]], device=dev, dtype=torch.float32)
 
-        out = lg({"image0": {"keypoints": kn0[None].float(), "descriptors": d0[None], "image_size": size(image0)},
-                  "image1": {"keypoints": kn1[None].float(), "descriptors": d1[None], "image_size": size(image1)}})
+        out = lg({"image0": {"keypoints": kn0[None].float(), "descriptors": d0[None], "image_size": size(wh0)},
+                  "image1": {"keypoints": kn1[None].float(), "descriptors": d1[None], "image_size": size(wh1)}})
         idx = out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
         conf = out["scores"][0].float().cpu().numpy()
         return kc0[idx[:, 0]], kc1[idx[:, 1]], conf
+
+    def _match_resized(self, image0, image1, mask0, mask1):
+        with self._autocast():
+            kn0, d0, kc0 = self._extract_cached(image0, mask0)
+            kn1, d1, kc1 = self._extract_cached(image1, mask1)
+        return self._glue(kn0, d0, image0.shape[1::-1], kc0, kn1, d1, image1.shape[1::-1], kc1)
 
     # -- in-plane rotation: the upright keypoints, described in the turned image ------------------------
     def _describe(self, image: np.ndarray, kpts):
@@ -618,24 +623,11 @@ class _LightGlueMatcher(_BaseMatcher):
         return self._remembered(("rot", round(rotation, 6)), image, mask, compute)
 
     def _match_resized_rotated(self, image0, image1, mask0, mask1, rotation: float):
-        import torch
-
-        lg = self._lightglue()
         with self._autocast():
             kn0, d0, kc0 = self._extract_cached(image0, mask0)
-            _kn1, d1, pr1, kc1, (cw, ch) = self._rotated_cached(image1, mask1, rotation)
-        if len(kc0) == 0 or len(kc1) == 0:
-            return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0)
-        lg.conf.filter_threshold = self.filter_threshold
-        lg.conf.mp = self.half
-        dev = kn0.device
-        s0 = torch.tensor([[image0.shape[1], image0.shape[0]]], device=dev, dtype=torch.float32)
-        s1 = torch.tensor([[cw, ch]], device=dev, dtype=torch.float32)
-        out = lg({"image0": {"keypoints": kn0[None].float(), "descriptors": d0[None], "image_size": s0},
-                  "image1": {"keypoints": pr1[None].float(), "descriptors": d1[None], "image_size": s1}})
-        idx = out["matches"][0].cpu().numpy().astype(np.int64).reshape(-1, 2)
-        conf = out["scores"][0].float().cpu().numpy()
-        return kc0[idx[:, 0]], kc1[idx[:, 1]], conf
+            _kn1, d1, pr1, kc1, wh1 = self._rotated_cached(image1, mask1, rotation)
+        # image1's side: its upright keypoints at their positions in the turned canvas (LightGlue's geometry)
+        return self._glue(kn0, d0, image0.shape[1::-1], kc0, pr1, d1, wh1, kc1)
 
     keypoints_best_first = True  # the extractor returns its keypoints strongest first (else in image order)
 
@@ -655,8 +647,8 @@ class _LightGlueMatcher(_BaseMatcher):
         cheaply: mutual nearest neighbours of the descriptors (no LightGlue), then the inliers of a
         fundamental matrix (OpenCV MAGSAC, 3 px in the resized images, 500 iterations), over
         ``ROTATION_SCORE_KEYPOINTS`` keypoints of each image (the strongest where the extractor sorts them:
-        XFeat, ALIKED's top-k mode; else spread evenly over them: DISK).  ``{angle: inliers}``; used to pick the angle worth a full :meth:`match`
-        (``popesfm.sfm.matching.match_views``)."""
+        XFeat, ALIKED's top-k mode; else spread evenly over them: DISK).  ``{angle: inliers}``; used to pick
+        the angle worth a full :meth:`match` (``popesfm.sfm.matching.match_views``)."""
         import torch
 
         image0 = _check_image(image0, "image0")

@@ -145,6 +145,12 @@ class MapperConfig:
     max_image_side: int = 1600
     blank_std: float = 2.0  # a view whose grey-level standard deviation is below this is a blank frame
 
+    def match_options(self) -> dict:
+        """The keyword arguments of :func:`popesfm.sfm.matching.match_views` these settings give."""
+        return {"crop_size": self.crop_size, "enlarge": self.crop_enlarge, "object_centric": not self.use_background,
+                "rotations": self.rotation_search, "rotation_gate": self.rotation_gate_inliers,
+                "rotation_gain": (self.rotation_gain_ratio, self.rotation_gain_margin)}
+
     def check(self) -> None:
         """Raise ValueError (one line) for a value the mapper cannot use."""
         from ..config import check_fields
@@ -669,10 +675,7 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
         if not cached:
             run.stage(f"match {n + 1}/{len(pairs)}", b.name)
             matcher = matcher or run.matcher
-        m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
-                        object_centric=not mc.use_background, cache_dir=run.layout.cache,
-                        rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers,
-                        rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
+        m = match_views(matcher, a, b, cache_dir=run.layout.cache, **mc.match_options())
         turned += m.rotation != 0
         out[(i, j)] = m
         run.timed("match", t)
@@ -1374,10 +1377,7 @@ def _retry_failed(run: _Run, pair_matches: dict, cameras: dict, db_path: Path) -
             if not (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file():
                 run.stage(f"retry: match {n + 1}/{len(new)}", b.name)
                 matcher = matcher or run.matcher
-            m = match_views(matcher, a, b, mc.crop_size, mc.crop_enlarge,
-                            object_centric=not mc.use_background, cache_dir=run.layout.cache,
-                            rotations=mc.rotation_search, rotation_gate=mc.rotation_gate_inliers,
-                            rotation_gain=(mc.rotation_gain_ratio, mc.rotation_gain_margin))
+            m = match_views(matcher, a, b, cache_dir=run.layout.cache, **mc.match_options())
             run.report["pairs_turned"] = run.report.get("pairs_turned", 0) + int(m.rotation != 0)
             pair_matches[(i, j)] = m
             for k in (i, j):
@@ -1579,7 +1579,7 @@ def _centre_prompt_camera(run: _Run, pair_matches: dict) -> None:
 
     for key, m in list(pair_matches.items()):
         if key[0] == 0:  # the prompt is run.all[0]: pairs (0, j) carry its keypoints as kpts0
-            pair_matches[key] = Matches(np.asarray(m.kpts0, float) + off, m.kpts1, m.confidence)
+            pair_matches[key] = Matches(np.asarray(m.kpts0, float) + off, m.kpts1, m.confidence, m.rotation)
     Kc = K.copy()
     Kc[0, 2], Kc[1, 2] = w2 / 2.0, h2 / 2.0
     run.report["prompt_canvas"] = {"size": [w2, h2], "offset": [round(float(off[0]), 3), round(float(off[1]), 3)],
@@ -1633,8 +1633,10 @@ _DETECTOR_ONLY_MODEL_KEYS = ("segmenter", "encoder_canvas")
 
 
 def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None) -> dict:
-    """The settings the cached results of an output folder depend on (``cache/settings.json``); not the
-    input files themselves (the image folder, the prompt)."""
+    """The settings the cached results of an output folder depend on (``cache/settings.json``), as JSON reads
+    them back; not the input files themselves (the image folder, the prompt)."""
+    import json
+
     c = _config_dict(cfg)
     skip = _CACHE_MODEL_SKIP + (_DETECTOR_ONLY_MODEL_KEYS if masks is not None else ())
     mapper = {k: c["mapper"][k] for k in _CACHE_MAPPER_KEYS}
@@ -1644,11 +1646,12 @@ def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt
     def numbers(text: str | None):
         return None if text is None else [round(float(x), 6) for x in str(text).split(",")]
 
-    return {"models": {k: v for k, v in c["models"].items() if k not in skip},
-            "detect": c["detect"] if masks is None else "(--masks given)",
-            "mapper": mapper,
-            "masks": str(Path(masks).resolve()) if masks is not None else None,
-            "intrinsics": numbers(intrinsics), "prompt_intrinsics": numbers(prompt_intrinsics)}
+    out = {"models": {k: v for k, v in c["models"].items() if k not in skip},
+           "detect": c["detect"] if masks is None else "(--masks given)",
+           "mapper": mapper,
+           "masks": str(Path(masks).resolve()) if masks is not None else None,
+           "intrinsics": numbers(intrinsics), "prompt_intrinsics": numbers(prompt_intrinsics)}
+    return json.loads(json.dumps(out, default=str))  # tuples as lists, as they read back
 
 
 def _settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
@@ -1686,7 +1689,7 @@ def resume_refusal(layout: OutputLayout, settings: dict) -> str:
         old = None
     if not isinstance(old, dict):
         return ""
-    diff = _settings_differences(old, json.loads(json.dumps(settings, default=str)))
+    diff = _settings_differences(old, settings)
     if not diff:
         return ""
     return (f"{layout.root} was made with other settings ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
@@ -1696,14 +1699,12 @@ def resume_refusal(layout: OutputLayout, settings: dict) -> str:
 def _check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) -> None:
     """Refuse a ``--resume`` whose settings differ from those the folder's cache was made with (its
     detections and matches would be mixed with new ones, silently); else record them."""
-    import json
-
     if resume:
         why = resume_refusal(layout, settings)
         if why:
             raise ReconstructError(f"--resume: {why}: resume with the same settings, or start again with "
                                    f"--overwrite", code=2)
-    atomic_write_json(layout.cache / "settings.json", json.loads(json.dumps(settings, default=str)))
+    atomic_write_json(layout.cache / "settings.json", settings)
 
 
 def _config_dict(cfg: ReconstructConfig) -> dict:
