@@ -177,6 +177,10 @@ class DetectConfig:
     # proposals
     proposals: str = "guided"  # "guided" (colour peaks + match clusters [+ features, grid]) | "grid" (automatic)
     guide_colour: bool = True  # point prompts at peaks of the prompt's colour-histogram back-projection
+    # ... and up to max_guided more colour peaks spread over the view (>= a tenth of its longer side apart):
+    # for an object on a large region of one prompt colour (lego's base plate), where every peak lands on
+    # that region; off by default (it cost the demo scene a view: docs/benchmarks.md, session 10)
+    guide_colour_spread: bool = False
     guide_matches: bool = True  # point prompts at clusters of the prompt's whole-frame matches
     guide_prompt_size: int = 160  # the prompt's longer side for the whole-frame guide matching
     guide_features: bool = False  # point prompts at peaks of SAM-feature similarity with the prompt
@@ -286,12 +290,16 @@ def _peaks(heat: np.ndarray, max_n: int, min_dist: int = 2) -> list[tuple[int, i
     return out
 
 
-def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int) -> np.ndarray:
+def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int,
+                  spread: bool = False) -> np.ndarray:
     """Peaks (COLMAP points) of the back-projection of the prompt object's hue/saturation histogram.
 
     Each bin's value is the likelihood ratio between the prompt's object pixels and the whole target
     (colours common in the target count little), capped at its 95th percentile; the back-projection is
-    blurred at 1/40 of the target's longer side and its maxima taken at least 24 px apart.
+    blurred at 1/40 of the target's longer side and its ``max_n`` best maxima taken at least 24 px apart;
+    with ``spread``, up to ``max_n`` more at least a tenth of that side apart, those not already near one
+    (a large uniform region of one prompt colour, such as a base plate, otherwise takes every peak and SAM
+    gets no point on the object's other colours).
     """
     hp = cv2.cvtColor(prompt, cv2.COLOR_RGB2HSV)
     ht = cv2.cvtColor(target, cv2.COLOR_RGB2HSV)
@@ -311,6 +319,10 @@ def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarra
     cell = 8
     small = cv2.resize(bp, (max(1, bp.shape[1] // cell), max(1, bp.shape[0] // cell)), interpolation=cv2.INTER_AREA)
     pk = _peaks(small, max_n, min_dist=3)
+    wide = max(3, int(round(max(target.shape[:2]) / (10 * cell))))
+    if spread and wide > 3:
+        pk += [q for q in _peaks(small, max_n, min_dist=wide)
+               if all(max(abs(q[0] - r), abs(q[1] - c)) > 3 for r, c, _ in pk)]
     sx, sy = bp.shape[1] / small.shape[1], bp.shape[0] / small.shape[0]
     return np.array([[(c + 0.5) * sx, (r + 0.5) * sy] for r, c, v in pk if v > 0]).reshape(-1, 2)
 
@@ -408,7 +420,7 @@ class Detector:
         pts = []
         if cfg.guide_colour:
             t0 = time.perf_counter()
-            pts.append(_colour_peaks(pc.image, pc.mask, target, cfg.max_guided))
+            pts.append(_colour_peaks(pc.image, pc.mask, target, cfg.max_guided, spread=cfg.guide_colour_spread))
             seconds["guide_colour"] = time.perf_counter() - t0
         if cfg.guide_matches:
             t0 = time.perf_counter()

@@ -345,3 +345,26 @@ def test_a_pose_from_a_proposal_that_was_not_matched_is_a_one_line_error():
                     chosen=1)
     with pytest.raises(ValueError, match="proposal 0 was not matched to the prompt"):
         pose_from_detection(det, np.eye(3), np.eye(3), candidate=0)
+
+
+def test_spread_colour_peaks_reach_a_small_region_beside_a_large_one():
+    """The colour guide's maxima sit where the back-projection is densest: on a large region of one prompt
+    colour (lego's base plate) all of them, so SAM gets no point on the object's other colour unless the
+    peaks are also spread (``detect.guide_colour_spread``)."""
+    from popesfm.detect import _colour_peaks
+
+    t = np.full((400, 400, 3), 255, np.uint8)
+    t[250:370, 30:150] = (200, 180, 120)  # the plate colour, a large region
+    t[40:70, 320:350] = (230, 190, 30)  # the other colour, small and far away
+    p = np.full((100, 100, 3), 255, np.uint8)
+    p[:, :94] = (200, 180, 120)  # the prompt's colours in the target's proportions: equal likelihood ratios
+    p[:, 94:] = (230, 190, 30)
+
+    def in_small(pk):
+        return int(((pk[:, 0] > 310) & (pk[:, 0] < 360) & (pk[:, 1] > 30) & (pk[:, 1] < 80)).sum())
+
+    near = _colour_peaks(p, None, t, 8)
+    spread = _colour_peaks(p, None, t, 8, spread=True)
+    assert len(near) == 8 and in_small(near) == 0
+    assert in_small(spread) >= 1 and len(spread) > 8
+    assert {tuple(q) for q in near} <= {tuple(q) for q in spread}  # the near peaks are kept
