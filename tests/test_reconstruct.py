@@ -99,6 +99,14 @@ def test_outputs_and_report(scene, full_run):
     bas = report["bundle"]
     assert bas and all(b["final_rmse"] <= b["initial_rmse"] + 1e-9 for b in bas)
     assert any(b["final_rmse"] < b["initial_rmse"] for b in bas)
+    # the final polish: every observation of the written model within mapper.final_max_reproj_error
+    polish = report["polish"]
+    assert polish["max_reproj_error"] == ReconstructConfig().mapper.final_max_reproj_error > 0
+    assert 0 < polish["observations_after"] <= polish["observations_before"]
+    assert rec.compute_num_observations() == polish["observations_after"]
+    worst = max(float(np.linalg.norm(rec.image(el.image_id).project_point(p.xyz) - rec.image(el.image_id).points2D[el.point2D_idx].xy))
+                for p in rec.points3D.values() for el in p.track.elements)
+    assert worst <= polish["max_reproj_error"] + 1e-6
     # the bootstrap's rotation is well determined here (no warning); an LM-O-like one would be warned about
     chosen = next(e for e in report["bootstrap"]["tried"] if e["view"] == report["bootstrap"]["view"])
     assert 0 < chosen["rot_sigma_deg"] < 1.0
@@ -171,6 +179,36 @@ def test_resume_with_other_matching_settings_is_refused(scene, full_run, tmp_pat
     assert json.loads((out / "cache" / "settings.json").read_text()) == settings  # the record is kept
     res = _run(scene, out, resume=True)
     assert res.num_registered == full_run.num_registered
+
+
+def test_resume_with_other_input_images_is_refused(scene, full_run, tmp_path):
+    """The cache is keyed by image names: a --resume after an image was replaced, added or removed would
+    reuse a stale detection and match list (the pair list, and so the keypoint ids, depend on every view)."""
+    import cv2
+
+    root, gt = scene
+    out = tmp_path / "run"
+    shutil.copytree(full_run.out_dir, out)
+    images = tmp_path / "images"
+    shutil.copytree(root / "images", images)
+
+    def resume():
+        return reconstruct(images, root / "prompt.png", out, _fast_config(), intrinsics=_kstr(gt["images"][0]["K"]),
+                           prompt_intrinsics=_kstr(gt["prompt"]["K"]), masks=root / "masks", resume=True)
+
+    bgr = cv2.imread(str(images / "003.png"))
+    cv2.imwrite(str(images / "003.png"), np.ascontiguousarray(bgr[:, ::-1]))  # another picture, same name
+    with pytest.raises(ReconstructError, match=r"other input images \(1 image\(s\) changed: 003.png\)") as exc:
+        resume()
+    assert exc.value.code == 2 and "\n" not in str(exc.value)
+    shutil.copy(root / "images" / "003.png", images / "003.png")
+    (images / "999.png").unlink()
+    cv2.imwrite(str(images / "new.png"), np.ascontiguousarray(bgr[::-1]))  # (a copy would be skipped as a duplicate)
+    with pytest.raises(ReconstructError, match=r"1 image\(s\) new: new.png; 1 image\(s\) gone: 999.png"):
+        resume()
+    (images / "new.png").unlink()
+    shutil.copy(root / "images" / "999.png", images / "999.png")
+    assert resume().num_registered == full_run.num_registered  # the same files again: resumes
 
 
 def test_a_bad_configuration_is_refused_before_any_work(scene, tmp_path):

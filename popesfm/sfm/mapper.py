@@ -91,6 +91,10 @@ class MapperConfig:
     abs_pose_min_inlier_ratio: float = 0.25
     abs_pose_max_error: float = 8.0  # px
     filter_max_reproj_error: float = 4.0  # px
+    # Final polish: after the last global refinement, observations whose reprojection error exceeds this
+    # are dropped and the model is bundle-adjusted again (twice); 0 = off.  The mapping itself keeps the
+    # looser filter_max_reproj_error (a tighter one while views are added changes which views link up).
+    final_max_reproj_error: float = 3.0  # px
     filter_min_tri_angle: float = 1.5  # deg
     local_ba_images: int = 6
     global_ba_every: int = 5  # global BA every N registered views (and at the end)
@@ -164,7 +168,7 @@ class MapperConfig:
             "min_pair_inliers": (1, None), "pair_max_error": (1e-6, None), "init_candidates": (1, None),
             "init_min_points": (1, None), "init_min_tri_angle": (0.0, 180.0), "bootstrap_warn_sigma_deg": (0.0, None),
             "abs_pose_min_inliers": (4, None), "abs_pose_min_inlier_ratio": unit, "abs_pose_max_error": (1e-6, None),
-            "filter_max_reproj_error": (1e-6, None), "filter_min_tri_angle": (0.0, 180.0), "local_ba_images": (1, None),
+            "filter_max_reproj_error": (1e-6, None), "final_max_reproj_error": (0.0, None), "filter_min_tri_angle": (0.0, 180.0), "local_ba_images": (1, None),
             "global_ba_every": (1, None), "max_reg_trials": (1, None), "retry_rounds": (0, None),
             "retry_neighbors": (0, None), "min_silhouette_agreement": unit, "retry_min_silhouette_agreement": unit,
             "confident_silhouette_agreement": unit, "defer_candidates": (0, None), "min_pair_consistency": unit,
@@ -547,9 +551,7 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
             continue
         found, score, reason, mask = False, 0.0, "", None
         if masks_dir is not None:
-            cand = [Path(masks_dir) / v.name, Path(masks_dir) / (Path(v.name).stem + ".png"),
-                    Path(masks_dir) / (v.name + ".png")]
-            mp = next((c for c in cand if c.is_file()), None)
+            mp = _user_mask_file(Path(masks_dir), v.name)
             if mp is None:
                 reason = f"no mask for {v.name} in {masks_dir}"
             else:
@@ -593,6 +595,12 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
         run.stage("detect", v.name, image=image, mask=mask)
         run.timed("detect", t)
         run.write_report()
+
+
+def _user_mask_file(masks_dir: Path, name: str) -> Path | None:
+    """A view's mask in the ``--masks`` folder: NAME, NAME's stem + .png or NAME + .png (None: none)."""
+    cand = [masks_dir / name, masks_dir / (Path(name).stem + ".png"), masks_dir / (name + ".png")]
+    return next((c for c in cand if c.is_file()), None)
 
 
 def _blank_reason(image: np.ndarray, min_std: float) -> str:
@@ -1244,6 +1252,22 @@ def _global_refine(run: _Run, opts, tri) -> None:
     run.mapper.filter_points(opts)
 
 
+def _polish(run: _Run) -> None:
+    """``mapper.final_max_reproj_error``: drop the observations beyond it, bundle-adjust, twice."""
+    limit = run.cfg.mapper.final_max_reproj_error
+    if limit <= 0 or run.rec.num_reg_images() < 3:
+        return
+    opts = _mapper_options(run)
+    opts.filter_max_reproj_error = limit
+    before = run.rec.compute_num_observations()
+    for _ in range(2):
+        run.mapper.filter_points(opts)
+        _bundle(run, None, "final bundle adjustment")
+    run.mapper.filter_points(opts)
+    run.report["polish"] = {"max_reproj_error": limit, "observations_before": int(before),
+                            "observations_after": int(run.rec.compute_num_observations())}
+
+
 # --------------------------------------------------------------------------------------------------
 # Retry pass: failed views against more registered views
 # --------------------------------------------------------------------------------------------------
@@ -1455,7 +1479,8 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
                                f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
     warnings = _input_warnings(p, views, prompt_intrinsics)
     layout = _prepare_out(Path(out), resume, overwrite)
-    _check_cache_settings(layout, cache_settings(cfg, masks, intrinsics, prompt_intrinsics), resume)
+    _check_cache_settings(layout, cache_settings(cfg, masks, intrinsics, prompt_intrinsics,
+                                                 input_digests(p, views, masks)), resume)
     for w in warnings:
         log.warning(w)
     run = _Run(layout, cfg, observer)
@@ -1539,6 +1564,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
     _global_refine(run, opts, tri)
     _retry_failed(run, pair_matches, cameras, db_path)
     _global_refine(run, opts, tri) if run.rec.num_reg_images() > 2 else None
+    _polish(run)
     _record_pair_consistency(run)
     _finalise_failures(run)
     run.stage("write")
@@ -1632,9 +1658,45 @@ _CACHE_MODEL_SKIP = ("device", "weights", "allow_download", "half")  # how a mod
 _DETECTOR_ONLY_MODEL_KEYS = ("segmenter", "encoder_canvas")
 
 
-def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None) -> dict:
+def input_digests(prompt: View, views: list[View], masks) -> dict:
+    """``{"prompt": digest, "views": {name: digest}}``: a SHA-1 of each input file's bytes (with its mask file's
+    when ``masks`` is a folder holding one), so a resume can tell that the images are the same."""
+    import hashlib
+
+    def digest(v: View) -> str:
+        h = hashlib.sha1()
+        mask = None
+        if masks is not None:  # the file _detect reads (the prompt's: its file name)
+            mask = Path(masks) / Path(v.path).name if v.is_prompt else _user_mask_file(Path(masks), v.name)
+        for f in (Path(v.path), mask):
+            if f is not None and f.is_file():
+                with open(f, "rb") as fh:
+                    for block in iter(lambda: fh.read(1 << 20), b""):
+                        h.update(block)
+        return h.hexdigest()[:16]
+
+    return {"prompt": digest(prompt), "views": {v.name: digest(v) for v in views}}
+
+
+def _input_differences(old, new) -> list[str]:
+    """What changed between two :func:`input_digests` (names of changed, added and removed views)."""
+    if not isinstance(old, dict) or not isinstance(new, dict):
+        return []
+    out = ["the prompt image changed"] if "prompt" in old and "prompt" in new and old["prompt"] != new["prompt"] else []
+    a, b = old.get("views"), new.get("views")
+    if isinstance(a, dict) and isinstance(b, dict):
+        for label, names in (("changed", [k for k in a if k in b and a[k] != b[k]]),
+                             ("new", [k for k in b if k not in a]), ("gone", [k for k in a if k not in b])):
+            if names:
+                names = sorted(names)
+                out.append(f"{len(names)} image(s) {label}: {', '.join(names[:3])}{', ...' if len(names) > 3 else ''}")
+    return out
+
+
+def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None,
+                   inputs: dict | None = None) -> dict:
     """The settings the cached results of an output folder depend on (``cache/settings.json``), as JSON reads
-    them back; not the input files themselves (the image folder, the prompt)."""
+    them back; ``inputs`` (:func:`input_digests`): the input files themselves."""
     import json
 
     c = _config_dict(cfg)
@@ -1651,6 +1713,8 @@ def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt
            "mapper": mapper,
            "masks": str(Path(masks).resolve()) if masks is not None else None,
            "intrinsics": numbers(intrinsics), "prompt_intrinsics": numbers(prompt_intrinsics)}
+    if inputs is not None:
+        out["inputs"] = inputs
     return json.loads(json.dumps(out, default=str))  # tuples as lists, as they read back
 
 
@@ -1689,10 +1753,14 @@ def resume_refusal(layout: OutputLayout, settings: dict) -> str:
         old = None
     if not isinstance(old, dict):
         return ""
-    diff = _settings_differences(old, settings)
+    inputs = _input_differences(old.get("inputs"), settings.get("inputs"))
+    others = _settings_differences({k: v for k, v in old.items() if k != "inputs"},
+                                   {k: v for k, v in settings.items() if k != "inputs"})
+    diff = inputs + others
     if not diff:
         return ""
-    return (f"{layout.root} was made with other settings ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
+    what = " and ".join(w for w, d in (("other input images", inputs), ("other settings", others)) if d)
+    return (f"{layout.root} was made with {what} ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
             f"its cached detections and matches belong to those")
 
 
@@ -1702,7 +1770,7 @@ def _check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) ->
     if resume:
         why = resume_refusal(layout, settings)
         if why:
-            raise ReconstructError(f"--resume: {why}: resume with the same settings, or start again with "
+            raise ReconstructError(f"--resume: {why}: resume with the same inputs and settings, or start again with "
                                    f"--overwrite", code=2)
     atomic_write_json(layout.cache / "settings.json", settings)
 
