@@ -350,7 +350,10 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
         click.echo(f"reusing the finished reconstruction in {recon} (delete it to run again)")
         from .sfm.state import load_output
 
-        rec, report = load_output(recon)
+        try:
+            rec, report = load_output(recon)
+        except (FileNotFoundError, ValueError) as exc:  # e.g. sparse/ deleted by hand
+            raise UserError(f"{_first_line(exc)}; delete {recon} to reconstruct it again") from None
     else:
         if viewer:
             from .viewer import LiveViewer

@@ -134,6 +134,7 @@ CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expect
     ("bad config value mapper.crop_size=0", "crop_size must be a number at least 32", 2, None),
     ("bad config value mapper.camera_model=FOO", "unknown camera_model 'FOO'", 2, None),
     ("bad config value bundle.huber_px=-1", "huber_px must be a positive number", 2, None),
+    ("bad config value mapper.final_max_reproj_error=-1", "final_max_reproj_error must be a number at least 0", 2, None),
     ("bad config value twoview.confidence=2", "confidence must be a number between 0 and 1", 2, None),
     ("single view", "need at least 2 views", 2, None),
     ("duplicate images only", "duplicate of 000.png", 2, None),

@@ -58,5 +58,7 @@ def test_demo_resumes_or_restarts_an_interrupted_reconstruction(tmp_path, record
     assert recorded[-1]["resume"] is False and recorded[-1]["overwrite"] is True
     (out / "recon" / "report.json").write_text(json.dumps({"finished": True}))
     n = len(recorded)
-    r = _demo(out)  # a finished reconstruction is reused, not recomputed
+    r = _demo(out)  # a finished reconstruction is reused, not recomputed (here its model is missing: one line)
     assert "reusing the finished reconstruction" in r.output and len(recorded) == n
+    assert r.exit_code == 2 and "has no model yet" in r.output and "delete" in r.output, r.output
+    assert not isinstance(r.exception, FileNotFoundError)

@@ -104,8 +104,11 @@ def test_outputs_and_report(scene, full_run):
     assert polish["max_reproj_error"] == ReconstructConfig().mapper.final_max_reproj_error > 0
     assert 0 < polish["observations_after"] <= polish["observations_before"]
     assert rec.compute_num_observations() == polish["observations_after"]
-    worst = max(float(np.linalg.norm(rec.image(el.image_id).project_point(p.xyz) - rec.image(el.image_id).points2D[el.point2D_idx].xy))
-                for p in rec.points3D.values() for el in p.track.elements)
+    def error(p, el) -> float:
+        img = rec.image(el.image_id)
+        return float(np.linalg.norm(img.project_point(p.xyz) - img.points2D[el.point2D_idx].xy))
+
+    worst = max(error(p, el) for p in rec.points3D.values() for el in p.track.elements)
     assert worst <= polish["max_reproj_error"] + 1e-6
     # the bootstrap's rotation is well determined here (no warning); an LM-O-like one would be warned about
     chosen = next(e for e in report["bootstrap"]["tried"] if e["view"] == report["bootstrap"]["view"])
