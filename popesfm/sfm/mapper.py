@@ -337,6 +337,13 @@ def _input_warnings(prompt: View, views: list[View], prompt_intrinsics: str | No
     return out
 
 
+def _hash_file(h, path: Path) -> None:
+    """Feed the bytes of ``path`` to the hashlib object ``h`` (in 1 MiB blocks)."""
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+
+
 def _duplicates(files: list[Path]) -> list[str | None]:
     """For each file, the name of an earlier byte-identical file, else None (only equal-sized files are hashed)."""
     import hashlib
@@ -356,9 +363,7 @@ def _duplicates(files: list[Path]) -> list[str | None]:
         for i in idx:
             h = hashlib.blake2b(digest_size=16)
             try:
-                with open(files[i], "rb") as f:
-                    for chunk in iter(lambda: f.read(1 << 20), b""):
-                        h.update(chunk)
+                _hash_file(h, files[i])
             except OSError:
                 continue  # unreadable: reported when its header is read
             d = h.digest()
@@ -1671,9 +1676,7 @@ def input_digests(prompt: View, views: list[View], masks) -> dict:
             mask = Path(masks) / Path(v.path).name if v.is_prompt else _user_mask_file(Path(masks), v.name)
         for f in (Path(v.path), mask):
             if f is not None and f.is_file():
-                with open(f, "rb") as fh:
-                    for block in iter(lambda: fh.read(1 << 20), b""):
-                        h.update(block)
+                _hash_file(h, f)
         return h.hexdigest()[:16]
 
     return {"prompt": digest(prompt), "views": {v.name: digest(v) for v in views}}
