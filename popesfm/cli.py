@@ -121,8 +121,9 @@ def _setup_logging() -> None:
     if not logger.handlers:
         h = logging.StreamHandler(sys.stderr)
         h.setFormatter(_Fmt())
+        h.setLevel(logging.WARNING)  # the INFO lines (stages) go to OUT/log.txt only
         logger.addHandler(h)
-        logger.setLevel(logging.WARNING)
+        logger.setLevel(logging.INFO)
         logger.propagate = False
 
 
@@ -149,6 +150,12 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
         sys.exit(EXIT_INTERRUPTED)
     except click.exceptions.Exit as exc:
         sys.exit(exc.exit_code)
+    except Exception as exc:  # a bug, not bad input: one line here, the traceback on request (and in OUT/log.txt)
+        if os.environ.get("POPESFM_DEBUG"):
+            raise
+        click.echo(f"popesfm: error: unexpected {type(exc).__name__}: {_first_line(exc)} (a run writes the "
+                   f"traceback to OUT/log.txt; POPESFM_DEBUG=1 prints it)", err=True)
+        sys.exit(EXIT_FAILURE)
     sys.exit(rv if isinstance(rv, int) else 0)
 
 
@@ -222,7 +229,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         raise UserError(str(exc), code=exc.code) from None
     except MissingWeightsError as exc:
         raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
-    except (FileNotFoundError, NotADirectoryError, PermissionError) as exc:
+    except (FileNotFoundError, NotADirectoryError, PermissionError, ValueError) as exc:
         raise UserError(str(exc)) from None
     except (OSError, RuntimeError) as exc:
         if _disk_full(exc, out):
@@ -240,7 +247,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         for fmt in [f.strip() for f in export_formats.split(",") if f.strip()]:
             dest = Path(out) / "export" / fmt
             try:
-                export_output(out, fmt, dest)
+                export_output(out, fmt, dest, overwrite=True)  # OUT/export/ is the run's own
             except ExportError as exc:
                 raise UserError(f"export {fmt}: {exc}") from None
             click.echo(f"exported {fmt} -> {dest}")
@@ -318,6 +325,7 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     import json
 
     from .eval.reconstruction import evaluate_poses, poses_of
+    from .models.weights import MissingWeightsError
     from .progress import CompositeObserver, ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
     from .synthetic import SceneConfig, generate_scene, load_gt
@@ -337,6 +345,12 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     recon = root / "recon"
     live = None
     resume = recon.is_dir() and any(recon.iterdir())  # continue (or reuse) what an earlier demo left
+    if resume:
+        from .sfm.outdir import MARKER, is_output_folder
+
+        if not is_output_folder(recon):
+            raise UserError(f"{recon} is not a popesfm output folder (no {MARKER} marker: made by an older popesfm, "
+                            f"or not by popesfm): delete it to run the demo again")
     overwrite = False
     if resume and not _finished(recon):
         from .sfm.mapper import cache_settings, resume_refusal
@@ -364,7 +378,9 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
                               prompt_intrinsics=fmt(pK), resume=resume, overwrite=overwrite,
                               observer=CompositeObserver(ProgressObserver(), live))
         except ReconstructError as exc:
-            raise UserError(str(exc), code=EXIT_FAILURE) from None
+            raise UserError(str(exc), code=exc.code) from None
+        except MissingWeightsError as exc:
+            raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
         rec, report = res.reconstruction, res.report
     _print_summary(report, recon)
     gt_poses = {im["name"]: (np.asarray(im["cam_from_object"]["R"]), np.asarray(im["cam_from_object"]["t"]))
@@ -498,8 +514,10 @@ def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, o
 @click.option("--alpha-masks", is_flag=True, help="instant-ngp: RGBA images with the object mask as alpha")
 @click.option("--aabb-scale", type=int, default=None, help="instant-ngp: aabb_scale (default 32)")
 @click.option("--obj-id", type=int, default=None, help="bop: object id (default 1)")
+@click.option("--overwrite", is_flag=True,
+              help="write into a non-empty --to: replace the files the export writes, keep the others")
 def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, copy_images, include_prompt,
-               alpha_masks, aabb_scale, obj_id):
+               alpha_masks, aabb_scale, obj_id, overwrite):
     """Export a reconstruction output folder OUT to the formats other tools read.
 
     Conventions of every format (axes, units, file layout) are in docs/formats.md. Poses are the model's
@@ -524,7 +542,7 @@ def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, co
             raise UserError(f"{flag} does not apply to {', '.join(fmts)}")
         opts[k] = v
     try:
-        results = export_output(out, fmts, to, frame=frame, object_size=object_size, **opts)
+        results = export_output(out, fmts, to, frame=frame, object_size=object_size, overwrite=overwrite, **opts)
     except (ExportError, FileNotFoundError, NotADirectoryError, PermissionError) as exc:
         raise UserError(str(exc)) from None
     for f, r in results.items():
@@ -533,29 +551,6 @@ def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, co
 
 
 # --- models -----------------------------------------------------------------------------------------
-_MODEL_KINDS = (("segmenter", "segment"), ("matcher", "match"), ("descriptor", "describe"))
-
-
-def list_backends() -> tuple[list[dict], list[str]]:
-    """Rows of every backend module's ``available_backends()`` and notes for modules that are not there."""
-    import importlib
-
-    rows, notes = [], []
-    for kind, mod in _MODEL_KINDS:
-        try:
-            module = importlib.import_module(f"popesfm.models.{mod}")
-        except ModuleNotFoundError as exc:
-            if exc.name != f"popesfm.models.{mod}":
-                raise
-            notes.append(f"{kind}s: popesfm.models.{mod} is not installed")
-            continue
-        if not hasattr(module, "available_backends"):
-            notes.append(f"{kind}s: popesfm.models.{mod} lists no backends")
-            continue
-        rows.extend(module.available_backends())
-    return rows, notes
-
-
 @main.command("models")
 @click.option("--json", "as_json", is_flag=True, help="print the table as JSON")
 @click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
@@ -566,8 +561,10 @@ def models_cmd(as_json, weights):
 
     from .config import ModelConfig
 
+    from .models.catalog import backend_rows
+
     build_model_config(ModelConfig(), weights=weights)
-    rows, notes = list_backends()
+    rows, notes = backend_rows()
     if as_json:
         click.echo(json.dumps({"backends": rows, "notes": notes}, indent=2))
         return
@@ -597,11 +594,20 @@ def models_cmd(as_json, weights):
 def _pose_config(model_kw, overrides, object_size=None):
     from .pose import PoseConfig
 
+    from .models.catalog import check_models
+    from .models.weights import MissingWeightsError
+
     cfg = PoseConfig()
     build_model_config(cfg.models, **model_kw)
     if object_size is not None:
         cfg.object_size = float(object_size)
     apply_cli_overrides(cfg, overrides)
+    try:
+        check_models(cfg.models)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    except MissingWeightsError as exc:
+        raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
     return cfg
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,7 +53,10 @@ def _coerce(value: str, current: Any) -> Any:
     if isinstance(current, int) and not isinstance(current, bool):
         return int(value)
     if isinstance(current, float):
-        return float(value)
+        number = float(value)
+        if math.isnan(number):
+            raise ValueError(f"expected a number, got {value!r}")
+        return number
     if isinstance(current, (list, tuple, dict)) or current is None:
         try:
             return json.loads(value)
@@ -64,10 +68,12 @@ def _coerce(value: str, current: Any) -> Any:
 def check_fields(obj: Any, ranges: dict[str, tuple[float | None, float | None]] | None = None,
                  choices: dict[str, tuple[str, ...]] | None = None) -> None:
     """Raise ``ValueError`` (one line) for a field of ``obj`` outside its inclusive ``(low, high)`` range
-    (None: open) or not among its ``choices``; a config's ``check()`` (run by :func:`apply_overrides`)."""
+    (None: open, but finite; ``math.inf``: infinity allowed, e.g. a threshold that is off) or not among its
+    ``choices``; a config's ``check()`` (run by :func:`apply_overrides`)."""
     for name, (lo, hi) in (ranges or {}).items():
         v = getattr(obj, name)
-        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+        ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
+              and (math.isfinite(v) or hi == math.inf))
         if not ok or (lo is not None and v < lo) or (hi is not None and v > hi):
             if hi is None and lo is not None and 0 < lo < 1e-3:  # a tiny bound stands for "> 0"
                 raise ValueError(f"{name} must be a positive number, got {v!r}")

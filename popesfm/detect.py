@@ -203,10 +203,16 @@ class DetectConfig:
             raise ValueError(f"unknown proposals {self.proposals!r}; choose guided or grid")
         if self.select not in SELECT:
             raise ValueError(f"unknown select {self.select!r}; choose one of {', '.join(SELECT)}")
-        if not self.top_k >= 1:
-            raise ValueError(f"top_k must be at least 1, got {self.top_k}")
-        if not self.subject_eps > 0:
-            raise ValueError(f"subject_eps must be positive, got {self.subject_eps}")
+        from .config import check_fields
+
+        check_fields(self, {
+            "crop_enlarge": (1.0, None), "crop_size": (32, None), "prompt_size": (32, None), "top_k": (1, None),
+            "subject_eps": (1e-9, None), "verify_error_px": (1e-9, None), "criterion_min_matches": (1, None),
+            "min_criterion": (0.0, None), "guide_prompt_size": (32, None), "max_guided": (0, None),
+            "cluster_radius": (1e-9, 1.0), "grid_points": (0, 64), "max_proposals": (1, None),
+            "mask_dilate": (0.0, 1.0), "refine_max_growth": (1.0, None)})
+        if self.sigma is not None:
+            check_fields(self, {"sigma": (0.0, None)})
 
 
 @dataclass

@@ -18,15 +18,46 @@ class ImageError(ValueError):
     """An input image is missing, unreadable or not an image (message names the file)."""
 
 
-def list_images(folder: Path | str) -> list[Path]:
-    """Image files of ``folder`` (by extension, sorted by name). Raises ImageError when none exist."""
+# Images with more pixels than this are refused (a per-view "failed" status naming the size): decoding one
+# costs about 25 bytes per pixel at its peak (a 144-megapixel PNG: 3.7 GB), and the detector and the matcher
+# see at most 1600 px / 640 px crops of it anyway. 100 megapixels holds every phone and DSLR frame but the
+# largest sensor modes; downscale those first.
+MAX_IMAGE_PIXELS = 100_000_000
+
+
+def list_image_entries(folder: Path | str) -> tuple[list[Path], list[tuple[str, str]]]:
+    """Image files of ``folder`` (by extension, sorted by name) and the image-named entries that cannot be
+    files, with why (a symbolic-link loop, a broken link, a folder). Raises ImageError for a bad folder."""
+    import errno
+    import os
+    import stat
+
     folder = Path(folder)
     if not folder.exists():
         raise ImageError(f"image folder does not exist: {folder}")
     if not folder.is_dir():
         raise ImageError(f"not a folder: {folder}")
-    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS
-                   and not p.name.startswith("."))
+    files, skipped = [], []
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in IMAGE_EXTENSIONS or p.name.startswith("."):
+            continue
+        try:
+            st = os.stat(p)
+        except OSError as exc:
+            why = {errno.ELOOP: "a symbolic-link loop", errno.ENOENT: "a broken symbolic link"}.get(
+                exc.errno, exc.strerror or str(exc))
+            skipped.append((p.name, f"skipped: {why}"))
+            continue
+        if stat.S_ISREG(st.st_mode):
+            files.append(p)
+        else:
+            skipped.append((p.name, "skipped: not a regular file"))
+    return files, skipped
+
+
+def list_images(folder: Path | str) -> list[Path]:
+    """Image files of ``folder`` (by extension, sorted by name). Raises ImageError when none exist."""
+    files, _ = list_image_entries(folder)
     if not files:
         raise ImageError(f"no images (png, jpg, ...) in {folder}")
     return files
@@ -72,7 +103,8 @@ def load_image(path: Path | str, with_alpha: bool = False):
     if not path.is_file():
         raise ImageError(f"not a file: {path}")
     try:
-        with Image.open(path) as im:
+        with _quiet_open(path) as im:
+            _check_pixels(*im.size, path)
             im = ImageOps.exif_transpose(im)
             im.load()
             alpha = None
@@ -91,6 +123,8 @@ def load_image(path: Path | str, with_alpha: bool = False):
                 arr = _to_rgb_uint8(np.asarray(im))
             else:
                 arr = np.asarray(im.convert("RGB"))
+    except ImageError:
+        raise
     except UnidentifiedImageError:
         raise ImageError(f"not an image (or an unsupported format): {path}") from None
     except Image.DecompressionBombError:
@@ -114,9 +148,12 @@ def image_size(path: Path | str) -> tuple[int, int]:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
+        with _quiet_open(path) as im:
             w, h = im.size
+            _check_pixels(w, h, path)  # before anything past the header is read
             orient = im.getexif().get(0x0112, 1)
+    except ImageError:
+        raise
     except UnidentifiedImageError:
         raise ImageError(f"not an image (or an unsupported format): {path}") from None
     except Image.DecompressionBombError:
@@ -130,12 +167,28 @@ def image_size(path: Path | str) -> tuple[int, int]:
     return (h, w) if orient in (5, 6, 7, 8) else (w, h)
 
 
-def exif_focal_px(path: Path | str) -> float | None:
-    """Focal length in pixels from EXIF (35 mm equivalent, or focal length + sensor resolution), or None."""
+def _quiet_open(path: Path | str):
+    """``PIL.Image.open`` without its DecompressionBombWarning: the size limit here is our own
+    (:data:`MAX_IMAGE_PIXELS`, a one-line error per view), not a stray warning line."""
+    import warnings
+
     from PIL import Image
 
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+        return Image.open(path)
+
+
+def _check_pixels(w: int, h: int, path: Path | str) -> None:
+    if w * h > MAX_IMAGE_PIXELS:
+        raise ImageError(f"image too large ({w}x{h}, {w * h / 1e6:.0f} megapixels; the limit is "
+                         f"{MAX_IMAGE_PIXELS / 1e6:.0f}): downscale it, e.g. to 6000 px on the longer side: {path}")
+
+
+def exif_focal_px(path: Path | str) -> float | None:
+    """Focal length in pixels from EXIF (35 mm equivalent, or focal length + sensor resolution), or None."""
     try:
-        with Image.open(path) as im:
+        with _quiet_open(path) as im:
             exif = im.getexif()
             w, h = im.size
             sub = exif.get_ifd(0x8769) if hasattr(exif, "get_ifd") else {}
@@ -198,6 +251,33 @@ def parse_intrinsics(text: str) -> Intrinsics:
     if not all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0 or vals[2] < 0 or vals[3] < 0:
         raise ValueError(f"invalid intrinsics {text!r}: focal lengths must be > 0 and the principal point >= 0")
     return Intrinsics(*vals, source="given")
+
+
+# Plausible intrinsics relative to the image's longer side L: a focal length from 0.05 L (a field of view of
+# about 170 degrees) to 50 L (about 1 degree), a principal point inside the image or within a quarter of its
+# sides of it. A prompt is a crop, whose principal point can lie far outside it and whose focal length can
+# be many crop widths (a small object upscaled), so its bounds are 200 times wider. Values beyond these are
+# typing errors (``1e9``) that would otherwise abort the bundle adjuster.
+FOCAL_RANGE = (0.05, 50.0)
+PRINCIPAL_MARGIN = 0.25
+CROP_FACTOR = 200.0
+
+
+def check_intrinsics(intr: Intrinsics, width: int, height: int, what: str, crop: bool = False) -> None:
+    """Raise ValueError (one line, naming ``what``) when ``intr`` cannot belong to a ``width`` x ``height``
+    image (bounds above; ``crop``: a prompt crop's wider bounds)."""
+    long_side = float(max(width, height))
+    wide = CROP_FACTOR if crop else 1.0
+    lo, hi = FOCAL_RANGE[0] / wide, FOCAL_RANGE[1] * wide
+    for name, f in (("fx", intr.fx), ("fy", intr.fy)):
+        if not lo * long_side <= f <= hi * long_side:
+            raise ValueError(f"{what}: {name} = {f:g} px is not a focal length of a {width}x{height} image "
+                             f"(expected {lo * long_side:g} to {hi * long_side:g} px)")
+    m = PRINCIPAL_MARGIN * wide
+    for name, c, side in (("cx", intr.cx, width), ("cy", intr.cy, height)):
+        if not -m * side <= c <= (1 + m) * side:
+            raise ValueError(f"{what}: {name} = {c:g} px is not near a {width}x{height} image (expected "
+                             f"{-m * side:g} to {(1 + m) * side:g} px)")
 
 
 def intrinsics_prior(path: Path | str | None, width: int, height: int) -> Intrinsics:

@@ -393,7 +393,10 @@ class LiveViewer(ReconstructionObserver):
         self.config = config or ViewerConfig()
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self._print = print_fn or (lambda s: print(s, flush=True))
-        with contextlib.redirect_stdout(io.StringIO()):  # viser always prints a banner; we print one line
+        from .viewer_access import guarded_serve
+
+        # viser always prints a banner (we print one line); the guard refuses pages of other sites
+        with contextlib.redirect_stdout(io.StringIO()), guarded_serve(host):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.host = host
         self.port = int(self.server.get_port())
@@ -441,12 +444,26 @@ class LiveViewer(ReconstructionObserver):
         self._thread.start()
         if verbose:
             self._print(f"popesfm viewer: {self.url}")
+            self._warn_if_exposed()
 
     # ---------------------------------------------------------------------------------------------------------
     @property
     def url(self) -> str:
         host = self.host if self.host not in ("0.0.0.0", "::", "") else "127.0.0.1"
         return f"http://{host}:{self.port}"
+
+    def _warn_if_exposed(self) -> None:
+        from .viewer_access import is_loopback, network_addresses
+
+        if is_loopback(self.host):
+            return
+        if self.host in ("0.0.0.0", "::", ""):
+            urls = ", ".join(f"http://{a if ':' not in a else f'[{a}]'}:{self.port}" for a in network_addresses())
+            where = f"on every interface ({urls or 'no other address found'})"
+        else:
+            where = f"at {self.url}"
+        self._print(f"warning: the viewer is reachable from the network {where}: anyone who can reach this "
+                    f"machine can see the reconstruction and its images")
 
     # ----------------------------------------------------------------------------------------- observer API --
     def on_start(self, view_names: list[str], prompt_name: str) -> None:
@@ -806,15 +823,32 @@ class LiveViewer(ReconstructionObserver):
             note = " (filters apply from the next update)"
         self._points_md.content = f"{len(xyz):,} of {snap.num_points:,} points shown{note}"
 
+    def _image_path(self, name: str) -> Path | None:
+        """The image file of view ``name``, or ``None``: only an image file of the images folder (or the
+        prompt image the run was given) is ever opened, whatever a report says."""
+        from .io import IMAGE_EXTENSIONS
+
+        rep = self._report
+        if name == self._prompt_name and rep["prompt"].get("path"):
+            path = Path(rep["prompt"]["path"])
+        elif rep.get("images_dir") and name and Path(name).name == name and name not in (".", ".."):
+            path = Path(rep["images_dir"]) / name
+        else:
+            return None
+        if path.suffix.lower() not in IMAGE_EXTENSIONS:
+            return None
+        try:
+            real = path.resolve(strict=True)
+        except (OSError, RuntimeError):
+            return None
+        if name != self._prompt_name and not real.is_relative_to(Path(rep["images_dir"]).resolve()):
+            return None  # a link in the images folder that leads elsewhere
+        return real if real.is_file() else None
+
     def _thumbnail(self, name: str) -> np.ndarray | None:
         if name not in self._thumbs:
-            path = None
-            rep = self._report
-            if name == self._prompt_name and rep["prompt"].get("path"):
-                path = Path(rep["prompt"]["path"])
-            elif rep.get("images_dir"):
-                path = Path(rep["images_dir"]) / name
-            self._thumbs[name] = _load_rgb(path, self.config.thumbnail_px) if path and path.is_file() else None
+            path = self._image_path(name)
+            self._thumbs[name] = _load_rgb(path, self.config.thumbnail_px) if path is not None else None
         return self._thumbs[name]
 
     def _draw_cameras(self) -> None:
@@ -917,10 +951,8 @@ class LiveViewer(ReconstructionObserver):
             reason = (v or {}).get("reason") or (v or {}).get("status") or "not registered yet"
             client.add_notification(f"{name} is not registered", reason, auto_close_seconds=5.0)
         # show the view with its stored mask, when the files are known
-        rep = self._report
-        img_path = (Path(rep["prompt"]["path"]) if name == self._prompt_name and rep["prompt"].get("path")
-                    else (Path(rep["images_dir"]) / name if rep.get("images_dir") else None))
-        if img_path is not None and img_path.is_file():
+        img_path = self._image_path(name)
+        if img_path is not None:
             from .sfm.state import OutputLayout
 
             image = _load_rgb(img_path, 2 * self.config.panel_px)

@@ -84,10 +84,13 @@ def reconstruct_args(root: Path, gt, out: Path, *extra: str) -> list[str]:
 
 
 def messy_run(root: Path) -> dict:
-    """Build the folder and reconstruct it once into ``root/out`` (which already holds a user's file)."""
+    """Build the folder and reconstruct it once into ``root/out`` (a popesfm output folder that also holds a
+    user's file: ``--overwrite`` must leave it)."""
     images, masks, gt = messy_folder(root)
+    from popesfm.sfm.outdir import claim_output
+
     out = root / "out"
-    out.mkdir()
+    claim_output(out).release()  # an output folder popesfm made earlier, where the user then added a file
     (out / "notes.md").write_text("the user's own file in the output folder")
     before = {p: p.read_bytes() for p in list(images.iterdir()) + [out / "notes.md"]}
     rc, stdout, stderr = run_cli(reconstruct_args(root, gt, out, "--overwrite"), root)

@@ -69,6 +69,14 @@ def _setup(kind, root: Path, images: Path, prompt: Path):
         out.mkdir()
         (out / "keep.txt").write_text("precious")
         return [str(images), "--prompt", str(prompt), "--out", str(out)]
+    if kind in ("user folder --overwrite", "user folder --resume"):
+        (out / "masks").mkdir(parents=True)  # a user's folder that happens to use popesfm's names
+        (out / "notes.txt").write_text("precious")
+        (out / "masks" / "x.png").write_bytes(b"the user's own mask")
+        (out / "report.json").write_text('{"mine": true}')
+        return [str(images), "--prompt", str(prompt), "--out", str(out), kind.split()[-1]]
+    if kind.startswith("option "):  # "option --segmenter nope"
+        return [str(images), "--prompt", str(prompt), "--out", str(out), *kind.split()[1:]]
     if kind == "resume and overwrite":
         return [str(images), "--prompt", str(prompt), "--out", str(out), "--resume", "--overwrite"]
     if kind == "unknown config key":
@@ -125,6 +133,20 @@ CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expect
     ("invalid prompt intrinsics", "--prompt-intrinsics: invalid intrinsics", 2, None),
     ("existing output folder", "exists and is not empty", 2, None),
     ("resume and overwrite", "exclude each other", 2, None),
+    # a folder popesfm did not make is never written to, whatever the flags
+    ("user folder --overwrite", "is not a popesfm output folder", 2, None),
+    ("user folder --resume", "is not a popesfm output folder", 2, None),
+    # every model option is checked before anything is written (no folder is left to block the fixed command)
+    ("option --segmenter nope", "unknown segmenter 'nope'", 2, None),
+    ("option --matcher nope", "unknown matcher 'nope'", 2, None),
+    ("option --device cuda", "CUDA is not available", 2, None),
+    ("option --set models.device=tpu", "unknown device 'tpu'", 2, None),
+    # intrinsics that no camera of a 64x48 image has (1e9 used to abort the process inside Ceres)
+    ("option --intrinsics 500,500,1e9,24", "cx = 1e+09 px is not near a 64x48 image", 2, None),
+    ("option --intrinsics 1e-3,1e-3,32,24", "fx = 0.001 px is not a focal length", 2, None),
+    ("option --prompt-intrinsics 50,50,1e12,16", "--prompt-intrinsics: cx = 1e+12 px", 2, None),
+    ("option --set bundle.huber_px=inf", "huber_px must be a positive number, got inf", 2, None),
+    ("option --set twoview.confidence=nan", "bad value for 'twoview.confidence'", 2, None),
     ("unknown config key", "unknown config key", 2, None),
     # values no stage can use: a one-line reason before any work (they used to end in a traceback or a
     # misleading failure deep inside the run)
@@ -148,6 +170,11 @@ CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expect
 
 @pytest.mark.parametrize("kind,message,code,warning", CASES, ids=[c[0] for c in CASES])
 def test_bad_input_gives_one_line_and_its_exit_code(case, kind, message, code, warning):
+    if kind == "option --device cuda":
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("CUDA is available here")
     root, images, prompt = case
     before = {p: p.read_bytes() for p in root.rglob("*") if p.is_file()}
     args = _setup(kind, root, images, prompt)
@@ -166,7 +193,7 @@ def test_bad_input_gives_one_line_and_its_exit_code(case, kind, message, code, w
         assert len(lines) == 1, err
     for p, data in before.items():  # nothing that was there is lost or changed
         assert p.is_file() and p.read_bytes() == data, p
-    if code == 2 and kind != "existing output folder":
+    if code == 2 and kind != "existing output folder" and not kind.startswith("user folder"):
         assert not (root / "out").exists()  # a bad input leaves no output folder behind
     elif code == 1:  # the job ran: every view's reason is in the report
         report = json.loads((root / "out" / "report.json").read_text())
@@ -253,7 +280,10 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
     _img(images / "small.png", (320, 240))
     prompt = tmp_path / "prompt.png"
     _img(prompt, (64, 64))
-    run = M._Run(M._prepare_out(tmp_path / "out", False, False), M.ReconstructConfig())
+    from popesfm.sfm.outdir import claim_output
+
+    claim = claim_output(tmp_path / "out")
+    run = M._Run(claim.layout, M.ReconstructConfig())
     run.prompt, run.views, _ = M._views_from_inputs(images, prompt, None, None)
     run.all = [run.prompt] + run.views
     run.report["images_dir"] = str(images)
@@ -278,6 +308,7 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
     assert mask.shape == (2400, 3200)
     assert np.allclose(v.box, [2000, 1000, 2800, 1800], atol=2), v.box
     assert v.info["detected_at"] == [1600, 1200]
+    claim.release()
 
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

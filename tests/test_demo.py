@@ -27,7 +27,10 @@ def recorded(monkeypatch):
 
 
 def _interrupted_recon(recon, settings: dict) -> None:
-    """An OUT/recon as an interrupted run leaves it: cached matches, settings.json, an unfinished report."""
+    """An OUT/recon as an interrupted run leaves it: marked, cached matches, settings.json, an unfinished report."""
+    from popesfm.sfm.outdir import claim_output
+
+    claim_output(recon).release()
     (recon / "cache" / "matches").mkdir(parents=True)
     np.savez(recon / "cache" / "matches" / "a__b.npz", kpts0=np.zeros((0, 2)))
     (recon / "cache" / "settings.json").write_text(json.dumps(settings))
@@ -62,3 +65,12 @@ def test_demo_resumes_or_restarts_an_interrupted_reconstruction(tmp_path, record
     assert "reusing the finished reconstruction" in r.output and len(recorded) == n
     assert r.exit_code == 2 and "has no model yet" in r.output and "delete" in r.output, r.output
     assert not isinstance(r.exception, FileNotFoundError)
+
+
+def test_demo_refuses_a_recon_folder_popesfm_did_not_make(tmp_path, recorded):
+    out = tmp_path / "demo"
+    (out / "recon").mkdir(parents=True)
+    (out / "recon" / "notes.txt").write_text("mine")
+    r = _demo(out)
+    assert r.exit_code == 2 and "not a popesfm output folder" in r.output and not recorded, r.output
+    assert (out / "recon" / "notes.txt").read_text() == "mine"

@@ -167,6 +167,7 @@ def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
     assert messy_run["rc"] == 0
     out = tmp_path / "out"
     (out / "sparse").mkdir(parents=True)
+    shutil.copy(messy_run["out"] / ".popesfm", out / ".popesfm")  # the marker: a popesfm folder to resume
     shutil.copytree(messy_run["out"] / "cache", out / "cache")  # this test is about writing the model
     shutil.copytree(messy_run["out"] / "masks", out / "masks")
     (out / "cache" / "database.db").unlink()

@@ -133,8 +133,7 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
 
     monkeypatch.setattr(mapper_mod._Run, "checkpoint", checkpoint)
     # reuse the full run's matches (this test is about the mapping state; matching is cached alike)
-    (out / "cache").mkdir(parents=True)
-    shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
+    _seed_cache(out, full_run.out_dir)
     with pytest.raises(KeyboardInterrupt):
         _run(scene, out, resume=True)  # a folder with only cache/ resumes from that cache
     monkeypatch.setattr(mapper_mod._Run, "checkpoint", orig)
@@ -222,6 +221,16 @@ def test_a_bad_configuration_is_refused_before_any_work(scene, tmp_path):
     assert exc.value.code == 2 and not (tmp_path / "out").exists()
 
 
+def _seed_cache(out: Path, source: Path | None) -> None:
+    """A popesfm output folder holding ``source``'s cached matches and the settings they were made with."""
+    from popesfm.sfm.outdir import claim_output
+
+    claim_output(out).release()
+    if source is not None:
+        shutil.copytree(source / "cache" / "matches", out / "cache" / "matches")
+        shutil.copy(source / "cache" / "settings.json", out / "cache" / "settings.json")
+
+
 def test_resume_refusal_needs_a_cache_and_compares_shared_keys(tmp_path):
     from popesfm.sfm.mapper import cache_settings, resume_refusal
     from popesfm.sfm.state import OutputLayout
@@ -242,10 +251,12 @@ def test_resume_refusal_needs_a_cache_and_compares_shared_keys(tmp_path):
     del older["mapper"]["rotation_gain_ratio"]  # a key an older version did not record: not compared
     (layout.cache / "settings.json").write_text(json.dumps(older, default=str))
     assert resume_refusal(layout, cache_settings(_fast_config(), None, "500,500,320,240", None)) == ""
-    # a folder from before settings.json: its report's config is compared
+    # cached results whose settings are unknown are never reused
+    (layout.cache / "settings.json").write_text("{not json")
+    assert "settings.json is damaged" in resume_refusal(layout, made)
     (layout.cache / "settings.json").unlink()
     layout.report.write_text(json.dumps({"config": {"models": {"matcher": "xfeat"}, "mapper": {"crop_size": 640}}}))
-    assert "mapper.crop_size 640 -> 512" in resume_refusal(layout, made)
+    assert "no settings.json" in resume_refusal(layout, made)
 
 
 def test_view_without_the_object_gets_a_reason(full_run):
@@ -341,10 +352,9 @@ def test_retry_pass_registers_views_the_main_loop_left(scene, tmp_path):
     cfg.mapper.rotation_search = 1
 
     def run(out, **kw):
-        (out / "cache").mkdir(parents=True, exist_ok=True)
-        first = tmp_path / "no_retry" / "cache" / "matches"
-        if not (out / "cache" / "matches").exists() and first.exists():  # the first run's matches
-            shutil.copytree(first, out / "cache" / "matches")
+        first = tmp_path / "no_retry"
+        if not out.exists():
+            _seed_cache(out, first if first.exists() else None)  # the first run's matches
         return _run(scene, out, cfg, resume=True, **kw)
 
     cfg.mapper.retry_rounds = 0

@@ -58,7 +58,8 @@ def parse_formats(fmt: str | Sequence[str]) -> list[str]:
 
 
 def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str | os.PathLike,
-                  frame: str = "prompt", object_size: float | None = None, **opts: Any) -> dict[str, Any]:
+                  frame: str = "prompt", object_size: float | None = None, overwrite: bool = False,
+                  **opts: Any) -> dict[str, Any]:
     """Export the reconstruction in ``out_dir`` (a popesfm ``OUT/``) to ``to`` in one or more formats.
 
     ``fmt``: one format or several (comma-separated string or list); with one format the files go
@@ -72,7 +73,8 @@ def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str 
     ``voxel_size`` (ply), ``nb_neighbors`` / ``std_ratio`` (outlier removal, default 20 / 2.0),
     ``obj_id`` / ``scene_id`` / ``split`` (BOP, default 1 / 1 / "test"), ``seq`` (OnePose sequence
     folder, default "popesfm-1").  An option that no requested format takes is an error; an option is
-    passed only to the formats that take it.
+    passed only to the formats that take it.  ``to`` must be new or empty unless ``overwrite``: then the
+    files the export writes replace those of the same names, and every other file there is left alone.
 
     Poses: the model's ``cam_from_world`` (OpenCV axes) moved into the export frame, then written in
     each format's own convention (docs/formats.md).
@@ -98,6 +100,11 @@ def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str 
     to = Path(to)
     if to.resolve() == Path(out_dir).resolve():
         raise ExportError("the export folder must not be the output folder itself")
+    if to.exists() and not to.is_dir():
+        raise ExportError(f"{to} exists and is not a folder")
+    if to.is_dir() and any(to.iterdir()) and not overwrite:
+        raise ExportError(f"{to} exists and is not empty; choose a new or empty folder, or pass --overwrite to "
+                          f"replace the files the export writes (other files there are kept)")
     results: dict[str, Any] = {}
     for f in formats:
         dest = to if len(formats) == 1 else to / f

@@ -24,6 +24,8 @@ an ill-conditioned rotation) instead of a wrong pose.
 """
 from __future__ import annotations
 
+import math
+
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -75,7 +77,7 @@ class TwoViewConfig:
                             "min_iters": (0, None), "min_tri_angle_deg": (0.0, 180.0), "max_rot_inlier_ratio": (0.0, None),
                             "max_h_inlier_ratio": (0.0, None), "min_matches": (0, None), "min_inliers": (0, None),
                             "min_inlier_ratio": (0.0, 1.0), "max_rot_sigma_deg": (0.0, None), "bootstrap": (0, None),
-                            "bootstrap_fraction": (1e-3, 1.0), "max_rot_spread_deg": (0.0, None)},
+                            "bootstrap_fraction": (1e-3, 1.0), "max_rot_spread_deg": (0.0, math.inf)},
                      {"estimator": ("magsac", "ransac", "pycolmap")})
 
 

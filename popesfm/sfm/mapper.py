@@ -30,6 +30,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,10 +40,13 @@ from typing import Any, TypeVar
 import numpy as np
 
 from ..config import ModelConfig
-from ..io import ImageError, Intrinsics, image_size, intrinsics_prior, list_images, load_image, parse_intrinsics
+from ..io import (ImageError, Intrinsics, check_intrinsics, image_size, intrinsics_prior, list_image_entries,
+                  load_image, parse_intrinsics)
 from ..io import save_mask
 from .consistency import VerifiedPair, contradicted, load_verified_pairs, most_contradicted, pair_support
-from .state import OutputLayout, atomic_write_json, read_report, write_model_atomic
+from .outdir import OutputFolderError, claim_output
+from .state import (DamagedOutputError, OutputLayout, atomic_write_json, load_output, read_cached_npz, read_model,
+                    read_report, write_model_atomic)
 from .views import View
 
 T = TypeVar("T")
@@ -238,38 +242,15 @@ class ReconstructResult:
 # Inputs
 # --------------------------------------------------------------------------------------------------
 
-def _prepare_out(out_dir: Path, resume: bool, overwrite: bool) -> OutputLayout:
-    layout = OutputLayout(Path(out_dir))
-    if layout.root.exists() and any(layout.root.iterdir()):
-        if resume:
-            if not layout.report.is_file() and not layout.cache.is_dir():
-                raise ReconstructError(f"--resume: {layout.root} is not a popesfm output folder (no report.json, "
-                                       f"no cache/); nothing to resume", code=2)
-        elif overwrite:
-            import shutil
-
-            for child in ("sparse", "masks", "cache", "report.json", "points.ply", "log.txt"):
-                p = layout.root / child
-                if p.is_dir():
-                    shutil.rmtree(p)
-                elif p.exists():
-                    p.unlink()
-        else:
-            raise ReconstructError(
-                f"output folder {layout.root} exists and is not empty; pass --resume to continue it or "
-                f"--overwrite to start again", code=2)
-    layout.root.mkdir(parents=True, exist_ok=True)
-    layout.masks.mkdir(exist_ok=True)
-    layout.cache.mkdir(exist_ok=True)
-    return layout
-
-
 def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | None,
                        prompt_intrinsics: str | None) -> tuple[View, list[View], list[dict]]:
     """The prompt view and the image views (header reads only), plus per-file problems."""
-    files = list_images(images_dir)
+    files, skipped = list_image_entries(images_dir)
+    if not files:
+        raise ImageError(f"no images (png, jpg, ...) in {images_dir}"
+                         + (f" ({len(skipped)} skipped: {skipped[0][0]}: {skipped[0][1]})" if skipped else ""))
     given = parse_intrinsics(intrinsics) if intrinsics else None
-    problems: list[dict] = []
+    problems: list[dict] = [{"name": n, "status": "failed", "reason": why} for n, why in skipped]
     views: list[View] = []
     sized: list[tuple[Path, int, int]] = []
     for p, dup in zip(files, _duplicates(files)):
@@ -287,6 +268,7 @@ def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | No
         from collections import Counter
 
         given_size = Counter((w, h) for _, w, h in sized).most_common(1)[0][0]
+        check_intrinsics(given, *given_size, "--intrinsics")
     for p, w, h in sized:
         if given is not None:
             intr = _intrinsics_for_size(given, given_size, (w, h), p)
@@ -306,7 +288,9 @@ def _views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | No
     except ImageError as exc:
         raise ReconstructError(f"prompt: {exc}", code=2) from None
     if prompt_intrinsics:
-        pK = parse_intrinsics(prompt_intrinsics).K
+        pintr = parse_intrinsics(prompt_intrinsics)
+        check_intrinsics(pintr, pw, ph, "--prompt-intrinsics", crop=True)
+        pK = pintr.K
         psrc = "given"
     else:
         # A prompt is usually a crop of a photo taken with a camera like the views': same focal length,
@@ -409,12 +393,16 @@ class _Run:
         self.cache = None
         self.seconds: dict[str, float] = {}
         self._models: dict[str, Any] = {}
+        self._logged_stage: tuple[str, str | None] | None = None
         self.descs = None  # global descriptors, one row per entry of ``all`` (None: not computed)
         self.pair_stats: dict = {}  # (i, j) -> database.PairStats of the current correspondence graph
 
     # ---------------------------------------------------------------- helpers
     def stage(self, name: str, view: str | None = None, image=None, mask=None) -> None:
         self.report["stage"] = name
+        if (name, view) != self._logged_stage:  # a stage reports its image, then its mask: one log line
+            self._logged_stage = (name, view)
+            log.info("%s%s", name, f" {view}" if view else "")
         if self.obs is not None:
             try:
                 self.obs.on_stage(view or "", name, image=image, mask=mask)
@@ -502,7 +490,8 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
 
         prompt_mask = load_mask(Path(masks_dir) / Path(prompt.path).name)
     prompt_crop = None
-    need_detector = masks_dir is None and any(not (det_cache / f"{v.name}.npz").is_file() for v in run.views)
+    need_detector = masks_dir is None and any(read_cached_npz(det_cache / f"{v.name}.npz") is None
+                                              for v in run.views)
     cached_prompt_mask = run.layout.mask_path(prompt.name)
     if prompt_mask is None and cached_prompt_mask.is_file():
         from ..io import load_mask
@@ -529,8 +518,8 @@ def _detect(run: _Run, masks_dir: Path | None) -> None:
     for v in run.views:
         cache_file = det_cache / f"{v.name}.npz"
         mpath = run.layout.mask_path(v.name)
-        if cache_file.is_file() and (mpath.is_file() or not bool(np.load(cache_file)["found"])):
-            d = np.load(cache_file, allow_pickle=False)
+        d = read_cached_npz(cache_file)
+        if d is not None and (mpath.is_file() or not bool(d["found"])):
             v.info["detection"] = {"score": float(d["score"]), "reason": str(d["reason"])}
             if bool(d["found"]):
                 v.box, v.mask_path, v.status = d["box"], mpath, "detected"
@@ -652,10 +641,9 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
         run.stage("describe")
         dcache = run.layout.cache / "descriptors.npz"
         names = [run.all[i].name for i in active]
-        if dcache.is_file():
-            d = np.load(dcache, allow_pickle=False)
-            if list(d["names"]) == names:
-                descs = d["desc"]
+        d = read_cached_npz(dcache)
+        if d is not None and list(d["names"]) == names:
+            descs = d["desc"]
         if descs is None:
             try:
                 desc = run.descriptor
@@ -685,7 +673,8 @@ def _match(run: _Run) -> dict[tuple[int, int], Any]:
     for n, (i, j) in enumerate(pairs):
         a, b = run.all[i], run.all[j]
         t = time.time()
-        cached = (run.layout.cache / "matches" / f"{a.name}__{b.name}.npz").is_file()
+        # a damaged cache file is deleted here (with a warning), so the pair is matched again
+        cached = read_cached_npz(run.layout.cache / "matches" / f"{a.name}__{b.name}.npz") is not None
         if not cached:
             run.stage(f"match {n + 1}/{len(pairs)}", b.name)
             matcher = matcher or run.matcher
@@ -1469,6 +1458,12 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         cfg.check()
     except ValueError as exc:
         raise ReconstructError(f"bad configuration: {exc}", code=2) from None
+    from ..models.catalog import check_models
+
+    try:  # before anything is written: a misspelt backend or a missing GPU leaves no output folder behind
+        check_models(cfg.models)
+    except ValueError as exc:
+        raise ReconstructError(str(exc), code=2) from None
     images, prompt = Path(images), Path(prompt)
     try:  # inputs first: a bad input never leaves an output folder behind
         p, views, problems = _views_from_inputs(images, prompt, intrinsics, prompt_intrinsics)
@@ -1484,15 +1479,49 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         raise ReconstructError(f"need at least 2 views to reconstruct, {images} has 1 usable image{skipped}; "
                                f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
     warnings = _input_warnings(p, views, prompt_intrinsics)
-    layout = _prepare_out(Path(out), resume, overwrite)
+    try:
+        claim = claim_output(out, resume, overwrite)
+    except OutputFolderError as exc:
+        raise ReconstructError(str(exc), code=2) from None
+    try:
+        claim.start_log()
+        log.info("popesfm reconstruct %s --prompt %s --out %s (%d views%s)", images, prompt, out, len(views),
+                 ", resumed" if resume else "")
+        return _reconstruct_claimed(claim.layout, cfg, p, views, problems, warnings, images, masks, intrinsics,
+                                    prompt_intrinsics, resume, observer)
+    except DamagedOutputError as exc:
+        raise ReconstructError(str(exc), code=2) from None
+    except Exception:
+        if not isinstance(sys.exc_info()[1], ReconstructError):
+            claim.record_failure()
+        raise
+    finally:
+        claim.release()
+
+
+def _reconstruct_claimed(layout: OutputLayout, cfg: ReconstructConfig, p: View, views: list[View],
+                         problems: list[dict], warnings: list[str], images: Path, masks, intrinsics: str | None,
+                         prompt_intrinsics: str | None, resume: bool, observer) -> ReconstructResult:
+    """:func:`reconstruct` in its claimed (marked, locked) output folder."""
     _check_cache_settings(layout, cache_settings(cfg, masks, intrinsics, prompt_intrinsics,
                                                  input_digests(p, views, masks)), resume)
     for w in warnings:
         log.warning(w)
+    prev: dict = read_report(layout.root) if resume and layout.report.is_file() else {}
+    if prev.get("finished") and (layout.sparse / "images.bin").is_file():
+        # the same inputs and settings, already finished: nothing to redo (the model is not rewritten)
+        rec, prev = load_output(layout.root)
+        log.info("already finished; nothing to do")
+        if observer is not None:
+            try:
+                observer.on_update(rec, prev)
+                observer.on_finish(prev)
+            except Exception as exc:
+                log.warning("viewer: %s", exc)
+        reg = sum(1 for e in prev.get("views", []) if e.get("status") == "registered")
+        return ReconstructResult(layout.root, rec, prev, reg, len(views))
     run = _Run(layout, cfg, observer)
-    prev: dict = {}
-    if resume and layout.report.is_file():
-        prev = read_report(layout.root)
+    if prev:
         run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
         run.report["resumed"] = int(prev.get("resumed", 0))
     run.prompt, run.views, run.all = p, views, [p] + views
@@ -1533,7 +1562,7 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
 
     resumed = False
     if resume and (layout.sparse / "images.bin").is_file():
-        rec = pycolmap.Reconstruction(str(layout.sparse))
+        rec = read_model(layout.sparse)
         run.rec = rec
         _sync_keypoints(rec, run.db)  # the database may hold more keypoints (retry pairs) than the checkpoint
         _renew_mapper(run)
@@ -1585,6 +1614,8 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         except Exception as exc:
             log.warning("viewer: %s", exc)
     reg = sum(1 for v in run.views if v.status == "registered")
+    t = run.report["totals"]
+    log.info("registered %d/%d views + prompt, %d points, %.1f s", reg, len(run.views), t["points"], t["seconds"])
     return ReconstructResult(layout.root, run.rec, run.report, reg, len(run.views))
 
 
@@ -1738,25 +1769,22 @@ def _settings_differences(old: dict, new: dict, prefix: str = "") -> list[str]:
 
 def resume_refusal(layout: OutputLayout, settings: dict) -> str:
     """Why ``layout``'s cache cannot be resumed with ``settings`` (the first differences from the settings it
-    was made with: ``cache/settings.json``, else the ``config`` of an older folder's ``report.json``), or
-    "" when it can (also when nothing is cached yet)."""
+    was made with, ``cache/settings.json``; that file missing or unreadable), or "" when it can (also when
+    nothing is cached yet)."""
     import json
 
     cached = any(any((layout.cache / d).glob("*.npz")) for d in ("detections", "matches"))
     if not cached:
         return ""
-    old = None
     path = layout.cache / "settings.json"
+    if not path.is_file():
+        return f"{layout.root} holds cached results but no {path.name} saying what they were made with"
     try:
-        if path.is_file():
-            old = json.loads(path.read_text())
-        elif layout.report.is_file():  # a folder from before settings.json: its report's config
-            old = {k: v for k, v in json.loads(layout.report.read_text()).get("config", {}).items()
-                   if k in ("models", "mapper")}
+        old = json.loads(path.read_text())
     except (OSError, ValueError):
         old = None
     if not isinstance(old, dict):
-        return ""
+        return f"{path} is damaged, so what its cached results were made with is unknown"
     inputs = _input_differences(old.get("inputs"), settings.get("inputs"))
     others = _settings_differences({k: v for k, v in old.items() if k != "inputs"},
                                    {k: v for k, v in settings.items() if k != "inputs"})

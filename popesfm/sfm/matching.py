@@ -7,6 +7,7 @@ masks) and mapped back to full-image pixel coordinates (COLMAP convention).
 """
 from __future__ import annotations
 
+import logging
 from collections.abc import MutableMapping
 from pathlib import Path
 
@@ -14,6 +15,8 @@ import numpy as np
 
 from ..types import Matches
 from .views import View
+
+log = logging.getLogger("popesfm.matching")
 
 
 def select_pairs(num_views: int, descriptors: np.ndarray | None, k: int,
@@ -86,8 +89,8 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
     if path is not None and path.is_file():
         try:
             return _load_matches(path)
-        except Exception:  # corrupt cache entry: recompute
-            pass
+        except Exception as exc:  # damaged cache entry: recompute it
+            log.warning("cache file %s is damaged (%s); matching the pair again", path, type(exc).__name__)
     if object_centric:
         ca, cb = a.crop(crop_size, enlarge), b.crop(crop_size, enlarge)
         best = 0.0

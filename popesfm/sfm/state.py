@@ -138,18 +138,24 @@ def write_model_atomic(rec, sparse_dir: Path) -> None:
     release_memory()  # after each registered view: what bundle adjustment freed goes back to the OS
 
 
-def _binary_model_complete(folder: Path) -> bool:
-    """True when the COLMAP binary files in ``folder`` are whole: every record that the counts at their start
-    announce is there and nothing follows (images.bin and points3D.bin, written last, are walked record by
-    record; the small files must hold at least their count)."""
+def _damaged_model_file(folder: Path) -> str:
+    """The name of the first COLMAP binary file in ``folder`` that is not whole, "" when all are: every record
+    that the count at a file's start announces is there and nothing follows (images.bin and points3D.bin,
+    written last, are walked record by record; the small files must hold at least their count)."""
     import struct
 
-    for name in ("cameras.bin", "rigs.bin", "frames.bin"):
+    # the smallest record of each small file (a camera: ids, size and three parameters), so that a count
+    # field no file of this size can hold is caught before any reader reserves memory for it
+    for name, min_record in (("cameras.bin", 48), ("rigs.bin", 8), ("frames.bin", 8)):
         f = folder / name
-        if f.is_file() and f.stat().st_size < 8:
-            return False
+        if not f.is_file():
+            continue
+        head = f.read_bytes()[:8] if f.stat().st_size >= 8 else b""
+        if len(head) < 8 or struct.unpack("<Q", head)[0] * min_record > f.stat().st_size - 8:
+            return name
+    name = "images.bin"
     try:
-        data = (folder / "images.bin").read_bytes()
+        data = (folder / name).read_bytes()
         (n,) = struct.unpack_from("<Q", data, 0)
         pos = 8
         for _ in range(n):  # id u32, qvec 4d, tvec 3d, camera_id u32, name\0, n u64, n x (x, y, point3D_id)
@@ -158,16 +164,17 @@ def _binary_model_complete(folder: Path) -> bool:
             (m,) = struct.unpack_from("<Q", data, end + 1)
             pos = end + 9 + 24 * m
         if pos != len(data):
-            return False
-        data = (folder / "points3D.bin").read_bytes()
+            return name
+        name = "points3D.bin"
+        data = (folder / name).read_bytes()
         (n,) = struct.unpack_from("<Q", data, 0)
         pos = 8
         for _ in range(n):  # id u64, xyz 3d, rgb 3u8, error d, track length u64, track x (image_id, idx) u32
             (t,) = struct.unpack_from("<Q", data, pos + 43)
             pos += 51 + 8 * t
-        return pos == len(data)
+        return "" if pos == len(data) else name
     except (OSError, struct.error, ValueError):
-        return False
+        return name
 
 
 def _check_written(folder: Path) -> None:
@@ -175,7 +182,7 @@ def _check_written(folder: Path) -> None:
     normally), so a model is only swapped in once its files are whole."""
     import errno
 
-    if _binary_model_complete(folder):
+    if not _damaged_model_file(folder):
         return
     st = os.statvfs(folder)
     size = sum(f.stat().st_size for f in folder.iterdir())
@@ -184,20 +191,57 @@ def _check_written(folder: Path) -> None:
     raise OSError(errno.EIO, f"the model written to {folder} is incomplete")
 
 
+class DamagedOutputError(ValueError):
+    """A file of an output folder cannot be read (one line naming it and how to start over)."""
+
+
+def read_cached_npz(path: Path) -> dict[str, np.ndarray] | None:
+    """The arrays of a cache file, or None when there is none; a damaged one (truncated, not an npz, a key
+    missing) is deleted with a warning naming it, so its stage recomputes it from the inputs."""
+    import logging
+    import zipfile
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            return {k: d[k] for k in d.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
+        logging.getLogger("popesfm").warning("cache file %s is damaged (%s); computing it again", path,
+                                             str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        path.unlink(missing_ok=True)
+        return None
+
+
 def read_report(out_dir: Path) -> dict[str, Any]:
     path = OutputLayout(Path(out_dir)).report
     if not path.is_file():
         raise FileNotFoundError(f"{out_dir} is not a popesfm output folder (no report.json)")
-    return json.loads(path.read_text())
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        report = exc
+    if not isinstance(report, dict):
+        raise DamagedOutputError(f"{path} is damaged (not a JSON report); start again with --overwrite")
+    return report
+
+
+def check_model_files(folder: Path) -> None:
+    """Raise :class:`DamagedOutputError` unless the COLMAP binary model in ``folder`` is whole (checked
+    before pycolmap reads it: a garbage count field would have it allocate gigabytes first)."""
+    bad = _damaged_model_file(Path(folder))
+    if bad:
+        raise DamagedOutputError(f"{Path(folder) / bad} is damaged (truncated or not a COLMAP model file); start "
+                                 f"again with --overwrite")
 
 
 def load_output(out_dir: Path):
     """Read ``OUT/`` back: returns ``(pycolmap.Reconstruction, report dict)``.
 
-    Raises ``FileNotFoundError`` with a one-line message when the folder is not a popesfm output.
+    Raises ``FileNotFoundError`` with a one-line message when the folder is not a popesfm output, and
+    :class:`DamagedOutputError` when its report or model is damaged.
     """
-    import pycolmap
-
     layout = OutputLayout(Path(out_dir))
     report = read_report(out_dir)
     sparse = layout.sparse
@@ -206,5 +250,16 @@ def load_output(out_dir: Path):
         sparse = old  # crashed in the middle of a swap: the previous model is intact
     if not (sparse / "images.bin").is_file():
         raise FileNotFoundError(f"{out_dir} has no model yet (no sparse/0/images.bin)")
-    rec = pycolmap.Reconstruction(str(sparse))
-    return rec, report
+    return read_model(sparse), report
+
+
+def read_model(folder: Path):
+    """``pycolmap.Reconstruction`` of a binary model folder, checked first (:func:`check_model_files`)."""
+    import pycolmap
+
+    check_model_files(folder)
+    try:
+        return pycolmap.Reconstruction(str(folder))
+    except (RuntimeError, ValueError) as exc:
+        raise DamagedOutputError(f"the model in {folder} cannot be read ({str(exc).splitlines()[0] if str(exc) else exc}"
+                                 f"); start again with --overwrite") from None
