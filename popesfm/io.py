@@ -289,11 +289,31 @@ def intrinsics_prior(path: Path | str | None, width: int, height: int) -> Intrin
     return Intrinsics(f, f, width / 2.0, height / 2.0, source="prior 1.2*max(w,h)")
 
 
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename)."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
 def save_mask(path: Path | str, mask: np.ndarray) -> None:
     """Write a bool mask as an 8-bit PNG (255 = object), atomically."""
     import cv2
-
-    from .sfm.state import atomic_write_bytes
 
     ok, buf = cv2.imencode(".png", (np.asarray(mask) > 0).astype(np.uint8) * 255)
     if not ok:

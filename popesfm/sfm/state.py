@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from ..io import atomic_write_bytes
+
 
 @dataclass(frozen=True)
 class OutputLayout:
@@ -68,25 +70,6 @@ class OutputLayout:
         """``masks/NAME`` for PNG inputs, ``masks/NAME.png`` otherwise (e.g. ``a.jpg`` -> ``masks/a.jpg.png``)."""
         n = Path(image_name).name
         return self.masks / (n if n.lower().endswith(".png") else n + ".png")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (temp file in the same folder, fsync, rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
 
 
 def _json_default(o: Any) -> Any:
@@ -141,7 +124,12 @@ def write_model_atomic(rec, sparse_dir: Path) -> None:
 def _damaged_model_file(folder: Path) -> str:
     """The name of the first COLMAP binary file in ``folder`` that is not whole, "" when all are: every record
     that the count at a file's start announces is there and nothing follows (images.bin and points3D.bin,
-    written last, are walked record by record; the small files must hold at least their count)."""
+    written last, are walked record by record; the small files must hold at least their count).
+
+    This walk cannot be left to pycolmap's reader (4.2): it does not check its stream, so a truncated
+    cameras.bin reads back as a whole model, trailing bytes are ignored, a truncated images.bin either fails
+    on a stray id or loops forever on the failed stream (measured: a copy cut in half never returned), and a
+    garbage count makes it reserve memory for that many records before reading any."""
     import struct
 
     # the smallest record of each small file (a camera: ids, size and three parameters), so that a count
