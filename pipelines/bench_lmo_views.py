@@ -156,18 +156,20 @@ def _crop_intrinsics_allowed() -> None:
     """A prompt crop's principal point is negative when the object lies right of / below the frame's centre
     (``cx_crop = (cx - x0) * scale``); ``popesfm.io.parse_intrinsics`` rejects that (input validation meant
     for whole photos), so the benchmark parses the prompt's intrinsics itself."""
-    import popesfm.sfm.mapper as mapper_mod
+    import popesfm.sfm.inputs as inputs_mod
     from popesfm.io import Intrinsics
 
     def parse(text: str) -> Intrinsics:
         fx, fy, cx, cy = (float(v) for v in text.split(","))
         return Intrinsics(fx, fy, cx, cy)
 
-    mapper_mod.parse_intrinsics = parse
+    inputs_mod.parse_intrinsics = parse
 
 
 def run_popesfm(root: Path, info: dict, out: Path, seed_cache: Path | None) -> tuple[dict[int, np.ndarray], dict]:
-    from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.pipeline import reconstruct
+    from popesfm.sfm.run import ReconstructError
 
     _crop_intrinsics_allowed()
 

@@ -37,7 +37,9 @@ from popesfm.eval.reconstruction import evaluate_poses, poses_of  # noqa: E402
 def run_popesfm(s: MultiViewSet, work: Path, matcher: str | None, overrides: list[str],
                 detector: bool = False) -> dict:
     from popesfm.config import apply_overrides
-    from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.pipeline import reconstruct
+    from popesfm.sfm.run import ReconstructError
 
     cfg = ReconstructConfig()
     if matcher:

@@ -130,7 +130,8 @@ def _tag(scene_seed: int) -> str:
 def run(n: int, work: Path, detector: bool, overrides: list[str], seed: Path | None = None,
         scene_seed: int = 0) -> dict:
     from popesfm.config import apply_overrides
-    from popesfm.sfm.mapper import ReconstructConfig, reconstruct
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.pipeline import reconstruct
 
     tag = _tag(scene_seed)
     s = prepare_synthetic(work / f"scene{n}{tag}", views=n, seed=scene_seed)

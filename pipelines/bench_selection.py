@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from popesfm.pose import load_models
-    from popesfm.sfm.mapper import ReconstructConfig
+    from popesfm.sfm.config import ReconstructConfig
 
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)

@@ -169,7 +169,8 @@ def part1(args) -> list[str]:
 
 def part2(args) -> list[str]:
     from popesfm.progress import CompositeObserver
-    from popesfm.sfm.mapper import ReconstructConfig, reconstruct
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.pipeline import reconstruct
     from popesfm.synthetic import SceneConfig, generate_scene, load_gt
     from popesfm.viewer import LiveViewer
 

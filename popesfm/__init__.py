@@ -12,8 +12,8 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 _LAZY = {
-    "reconstruct": ("popesfm.sfm.mapper", "reconstruct"),
-    "ReconstructConfig": ("popesfm.sfm.mapper", "ReconstructConfig"),
+    "reconstruct": ("popesfm.sfm.pipeline", "reconstruct"),
+    "ReconstructConfig": ("popesfm.sfm.config", "ReconstructConfig"),
     "estimate_pose": ("popesfm.pose", "estimate_pose"),
     "load_models": ("popesfm.pose", "load_models"),
     "PoseConfig": ("popesfm.pose", "PoseConfig"),

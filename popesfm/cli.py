@@ -197,7 +197,9 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     """
     from .models.weights import MissingWeightsError
     from .progress import CompositeObserver, ProgressObserver
-    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from .sfm.config import ReconstructConfig
+    from .sfm.pipeline import reconstruct
+    from .sfm.run import ReconstructError
 
     if resume and overwrite:
         raise UserError("--resume and --overwrite exclude each other")
@@ -327,7 +329,9 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
     from .eval.reconstruction import evaluate_poses, poses_of
     from .models.weights import MissingWeightsError
     from .progress import CompositeObserver, ProgressObserver
-    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from .sfm.config import ReconstructConfig
+    from .sfm.pipeline import reconstruct
+    from .sfm.run import ReconstructError
     from .synthetic import SceneConfig, generate_scene, load_gt
 
     root = Path(out)
@@ -353,7 +357,7 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
                             f"or not by popesfm): delete it to run the demo again")
     overwrite = False
     if resume and not _finished(recon):
-        from .sfm.mapper import cache_settings, resume_refusal
+        from .sfm.resume import cache_settings, resume_refusal
         from .sfm.state import OutputLayout
 
         why = resume_refusal(OutputLayout(recon), cache_settings(cfg, None, fmt(K), fmt(pK)))

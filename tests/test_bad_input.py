@@ -269,7 +269,10 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
     from types import SimpleNamespace
 
     from popesfm.io import load_mask
-    from popesfm.sfm import mapper as M
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.inputs import views_from_inputs
+    from popesfm.sfm.masks import detect_objects
+    from popesfm.sfm.run import RunState
 
     images = tmp_path / "images"
     images.mkdir()
@@ -283,8 +286,8 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
     from popesfm.sfm.outdir import claim_output
 
     claim = claim_output(tmp_path / "out")
-    run = M._Run(claim.layout, M.ReconstructConfig())
-    run.prompt, run.views, _ = M._views_from_inputs(images, prompt, None, None)
+    run = RunState(claim.layout, ReconstructConfig())
+    run.prompt, run.views, _ = views_from_inputs(images, prompt, None, None)
     run.all = [run.prompt] + run.views
     run.report["images_dir"] = str(images)
     seen = []
@@ -297,8 +300,8 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
             seen.append((image.shape[:2], np.asarray(K_target).copy()))
             return SimpleNamespace(ok=True, mask=image.min(axis=2) == 255, score=1.0, reason="")
 
-    run._models["detector"] = Detector()
-    M._detect(run, None)
+    run.loaded["detector"] = Detector()
+    detect_objects(run, None)
     v = next(v for v in run.views if v.name == "big.png")
     (shape, K), (shape_small, K_small) = seen  # files in name order: big.png, small.png
     assert shape == (1200, 1600) and shape_small == (240, 320)
@@ -316,7 +319,8 @@ def test_very_large_views_are_downscaled_for_the_detector(tmp_path):
 def test_randomly_corrupted_view_never_crashes_reconstruct(tmp_path_factory, data):
     """Corrupted bytes in one view: reconstruct gives that view a one-line status and goes on (here up to its
     one-line 'object not found' end, since every mask is empty: no models needed)."""
-    from popesfm.sfm.mapper import ReconstructError, reconstruct
+    from popesfm.sfm.pipeline import reconstruct
+    from popesfm.sfm.run import ReconstructError
 
     root = tmp_path_factory.mktemp("corrupt")
     images, masks = root / "images", root / "masks"
@@ -434,7 +438,9 @@ def test_randomly_corrupted_view_through_the_whole_pipeline(tmp_path_factory, da
 
     from _messy import kstr
 
-    from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.pipeline import reconstruct
+    from popesfm.sfm.run import ReconstructError
 
     root, gt = _tiny_scene(tmp_path_factory)
     work = tmp_path_factory.mktemp("run")

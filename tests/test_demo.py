@@ -14,15 +14,16 @@ from popesfm.cli import main
 
 @pytest.fixture()
 def recorded(monkeypatch):
-    import popesfm.sfm.mapper as mapper
+    import popesfm.sfm.pipeline as pipeline
+    from popesfm.sfm.run import ReconstructError
 
     calls = []
 
     def fake_reconstruct(images, prompt, out, cfg, **kw):
         calls.append({"out": out, "cfg": cfg, **kw})
-        raise mapper.ReconstructError("stopped by the test")
+        raise ReconstructError("stopped by the test")
 
-    monkeypatch.setattr(mapper, "reconstruct", fake_reconstruct)
+    monkeypatch.setattr(pipeline, "reconstruct", fake_reconstruct)
     return calls
 
 
@@ -47,7 +48,7 @@ def test_demo_resumes_or_restarts_an_interrupted_reconstruction(tmp_path, record
     assert r.exit_code == 1 and "stopped by the test" in r.output, r.output
     assert (out / "scene" / "gt.json").is_file()
     assert recorded[-1]["resume"] is False and recorded[-1]["overwrite"] is False
-    from popesfm.sfm.mapper import cache_settings
+    from popesfm.sfm.resume import cache_settings
     from popesfm.synthetic import load_gt
 
     gt = load_gt(out / "scene")

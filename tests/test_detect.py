@@ -244,7 +244,7 @@ def test_subject_selection_picks_among_the_retrievals_top_k_without_matching():
 
 def test_bad_select_is_a_one_line_error():
     from popesfm.config import apply_overrides
-    from popesfm.sfm.mapper import ReconstructConfig
+    from popesfm.sfm.config import ReconstructConfig
 
     cfg = ReconstructConfig()
     assert cfg.detect.select == "subject"  # the reconstruction's default (photos of the object)
@@ -278,7 +278,7 @@ def test_subject_choice_finds_the_object_in_every_view(scene):
     the chosen box overlaps the GT box (IoU > 0.5) in >= 90 % of them (12 of 12 on 2026-12-17)."""
     from popesfm.io import load_image
     from popesfm.pose import load_models
-    from popesfm.sfm.mapper import ReconstructConfig
+    from popesfm.sfm.config import ReconstructConfig
 
     cfg = ReconstructConfig()
     cfg.models.device = "cpu"

@@ -221,7 +221,7 @@ def test_export_refuses_a_non_empty_folder_unless_overwrite(finished, tmp_path):
 
 def test_no_traceback_for_an_unexpected_error(tmp_path, monkeypatch, capsys):
     """An error popesfm did not foresee is one line on the console; the traceback goes to OUT/log.txt."""
-    from popesfm.sfm import mapper
+    from popesfm.sfm import pipeline
 
     def boom(*a, **k):
         raise KeyError("something unforeseen")
@@ -234,7 +234,7 @@ def test_no_traceback_for_an_unexpected_error(tmp_path, monkeypatch, capsys):
     for i in range(2):
         Image.fromarray(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)).save(images / f"{i}.png")
     Image.fromarray(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8)).save(tmp_path / "p.png")
-    monkeypatch.setattr(mapper, "_reconstruct_claimed", boom)
+    monkeypatch.setattr(pipeline, "run_stages", boom)
     from popesfm import cli
 
     monkeypatch.delenv("POPESFM_DEBUG", raising=False)

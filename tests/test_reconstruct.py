@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 
 from popesfm.eval.reconstruction import evaluate_poses, poses_of
-from popesfm.sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+from popesfm.sfm.config import ReconstructConfig
+from popesfm.sfm.pipeline import reconstruct
+from popesfm.sfm.run import ReconstructError
 from popesfm.sfm.state import load_output
 from popesfm.synthetic import SceneConfig, generate_scene, load_gt
 
@@ -120,10 +122,10 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
     _, gt = scene
     out = tmp_path / "run"
     # Interrupt (as Ctrl-C would) right after the third checkpoint.
-    import popesfm.sfm.mapper as mapper_mod
+    from popesfm.sfm.run import RunState
 
     calls = {"n": 0}
-    orig = mapper_mod._Run.checkpoint
+    orig = RunState.checkpoint
 
     def checkpoint(self):
         orig(self)
@@ -131,12 +133,12 @@ def test_interrupt_then_resume_gives_the_same_result(scene, full_run, tmp_path, 
         if calls["n"] == 3:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(mapper_mod._Run, "checkpoint", checkpoint)
+    monkeypatch.setattr(RunState, "checkpoint", checkpoint)
     # reuse the full run's matches (this test is about the mapping state; matching is cached alike)
     _seed_cache(out, full_run.out_dir)
     with pytest.raises(KeyboardInterrupt):
         _run(scene, out, resume=True)  # a folder with only cache/ resumes from that cache
-    monkeypatch.setattr(mapper_mod._Run, "checkpoint", orig)
+    monkeypatch.setattr(RunState, "checkpoint", orig)
     rec, report = load_output(out)  # a valid output folder after the interruption
     assert report["finished"] is False
     done_before = report["totals"]["registered"]
@@ -232,7 +234,7 @@ def _seed_cache(out: Path, source: Path | None) -> None:
 
 
 def test_resume_refusal_needs_a_cache_and_compares_shared_keys(tmp_path):
-    from popesfm.sfm.mapper import cache_settings, resume_refusal
+    from popesfm.sfm.resume import cache_settings, resume_refusal
     from popesfm.sfm.state import OutputLayout
 
     layout = OutputLayout(tmp_path / "out")
@@ -380,7 +382,8 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
     (occluders included), far fewer from a pose a few degrees off."""
     from types import SimpleNamespace
 
-    from popesfm.sfm.mapper import MapperConfig, _silhouette_agreement
+    from popesfm.sfm.config import MapperConfig
+    from popesfm.sfm.silhouette import silhouette_agreement
     from popesfm.sfm.state import OutputLayout
     from popesfm.sfm.views import View
     from scipy.spatial.transform import Rotation
@@ -397,11 +400,11 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
                  mask_path=OutputLayout(full_run.out_dir).mask_path(img.name))
         T = img.cam_from_world().matrix()
         cam = rec.camera(img.camera_id)
-        assert _silhouette_agreement(run, v, T, cam) >= thr
+        assert silhouette_agreement(run, v, T, cam) >= thr
         off = T.copy()
         off[:, :3] = Rotation.from_euler("y", 8, degrees=True).as_matrix() @ T[:, :3]
         off[:, 3] = Rotation.from_euler("y", 8, degrees=True).as_matrix() @ T[:, 3]
-        assert _silhouette_agreement(run, v, off, cam) < thr - 0.1
+        assert silhouette_agreement(run, v, off, cam) < thr - 0.1
         checked += 1
     assert checked >= 5
 
@@ -409,7 +412,7 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
 def test_confident_poses_are_registered_before_doubtful_ones():
     """The main loop's order: a pose below the confident agreement is undone while later candidates are
     tried; the best doubtful one is registered only when none is confident; nothing is lost."""
-    from popesfm.sfm.mapper import confident_first
+    from popesfm.sfm.register import confident_first
 
     def run(agreements, confident=0.975, max_deferred=8):
         log = []
@@ -458,7 +461,7 @@ def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():
 
     import pycolmap
 
-    from popesfm.sfm.mapper import _centre_prompt_camera
+    from popesfm.sfm.bootstrap import centre_prompt_camera
     from popesfm.sfm.views import View
     from popesfm.types import Matches
 
@@ -471,7 +474,7 @@ def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():
     k1 = rng.uniform(0, 640, (50, 2))
     pm = {(0, 3): Matches(k0.copy(), k1.copy(), np.ones(50)), (2, 3): Matches(k1.copy(), k1.copy(), np.ones(50))}
     run = SimpleNamespace(prompt=prompt, report={})
-    _centre_prompt_camera(run, pm)
+    centre_prompt_camera(run, pm)
     Kc = prompt.K
     after = pycolmap.Camera(model="PINHOLE", width=prompt.width, height=prompt.height,
                             params=[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]])
@@ -493,7 +496,8 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
 
     from popesfm.io import load_mask, save_mask
     from popesfm.pose import load_models
-    from popesfm.sfm.mapper import MapperConfig, _complete_mask, _silhouette_agreement
+    from popesfm.sfm.config import MapperConfig
+    from popesfm.sfm.silhouette import complete_mask, silhouette_agreement
     from popesfm.sfm.state import OutputLayout
     from popesfm.sfm.views import View
     from scipy.spatial.transform import Rotation
@@ -517,20 +521,20 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
         v = View(name=img.name, path=root / "images" / img.name, width=full.shape[1], height=full.shape[0],
                  K=np.eye(3), mask_path=tmp_path / f"{img.name}.part.png")
         T, cam = img.cam_from_world().matrix(), rec.camera(img.camera_id)
-        before = _silhouette_agreement(run, v, T, cam)
+        before = silhouette_agreement(run, v, T, cam)
         assert before < thr
-        info = _complete_mask(run, v, T, cam, thr)
+        info = complete_mask(run, v, T, cam, thr)
         if info is None:  # SAM may not complete every view; most it must
             continue
         done += 1
         assert info["area_after"] > 1.5 * info["area_before"] and info["agreement_after"] >= thr
-        assert _silhouette_agreement(run, v, T, cam) >= thr  # the veto now reads the completed silhouette
+        assert silhouette_agreement(run, v, T, cam) >= thr  # the veto now reads the completed silhouette
         # a pose 20 degrees off (the model projects beside the mask) completes nothing
         (layout.cache / "silhouettes" / f"{img.name}.png").unlink()
         for deg in (-20, 20):
             Ry = Rotation.from_euler("y", deg, degrees=True).as_matrix()
             off = np.hstack([Ry @ T[:, :3], (Ry @ T[:, 3])[:, None]])
-            assert _complete_mask(run, v, off, cam, thr) is None
+            assert complete_mask(run, v, off, cam, thr) is None
     assert done >= 2
 
 
@@ -605,8 +609,9 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
 
     import pycolmap
 
+    from popesfm.sfm.config import MapperConfig
     from popesfm.sfm.consistency import load_verified_pairs, pair_support
-    from popesfm.sfm.mapper import MapperConfig, _evict_contradicted
+    from popesfm.sfm.evict import evict_contradicted
     from popesfm.sfm.views import View
 
     out = full_run.out_dir
@@ -633,7 +638,7 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     shares = [v["pair_consistency"] for v in report["views"] if v["status"] == "registered"]  # in the report
     assert len(shares) == len(views) - 1 and all(0.8 * n < a <= n for a, n in shares)
     assert 0.8 * report["prompt"]["pair_consistency"][1] < report["prompt"]["pair_consistency"][0]
-    assert _evict_contradicted(run, pairs, "", opts) == []
+    assert evict_contradicted(run, pairs, "", opts) == []
 
     centre, up = _centre_and_up(rec, run.prompt.image_id)
     boot = report["bootstrap"]["view"]
@@ -644,7 +649,7 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     (tmp_path / "silhouettes" / f"{ghost.name}.png").write_bytes(b"")
     s = pair_support(rec, pairs, mc.pair_max_error)[ghost.image_id]
     assert s.ratio < 0.2 and s.disagreeing >= mc.contradiction_min_matches
-    assert _evict_contradicted(run, pairs, "x.png", opts) == [ghost.image_id]
+    assert evict_contradicted(run, pairs, "x.png", opts) == [ghost.image_id]
     assert not rec.image(ghost.image_id).has_pose and ghost.status == "detected"
     assert ghost.info["evicted"] == [{"after_registering": "x.png", "agreeing": s.agreeing,
                                       "disagreeing": s.disagreeing, "worst_pair": ghost.info["evicted"][0]["worst_pair"],
@@ -658,18 +663,18 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     _flip_about_up(rec, b.image_id, centre, up)
     s = pair_support(rec, pairs, mc.pair_max_error)
     assert s[b.image_id].ratio < mc.min_pair_consistency
-    assert _evict_contradicted(run, pairs, "", opts) == []
+    assert evict_contradicted(run, pairs, "", opts) == []
 
 
 def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run, tmp_path, monkeypatch):
     """In the real loop: right after one view's registration its pose is replaced by its far-side ghost (as a
     mirror match gives); the check that follows takes it out, the view is offered again, registered at the
     right pose, and every view ends up as accurate as without the ghost."""
-    import popesfm.sfm.mapper as m
+    import popesfm.sfm.register as register
 
     order = {v["name"]: v.get("registration_order", 0) for v in full_run.report["views"]}
     target = sorted((o, n) for n, o in order.items() if o)[len(order) // 3][1]  # registered in the main loop
-    real_check, done = m._evict_contradicted, []
+    real_check, done = register.evict_contradicted, []
 
     def ghost_then_check(run, pairs, after, opts):
         if after == target and not done:
@@ -678,7 +683,7 @@ def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run,
             _flip_about_up(run.rec, v.image_id, *_centre_and_up(run.rec, run.prompt.image_id))
         return real_check(run, pairs, after, opts)
 
-    monkeypatch.setattr(m, "_evict_contradicted", ghost_then_check)
+    monkeypatch.setattr(register, "evict_contradicted", ghost_then_check)
     cfg = _fast_config()
     cfg.mapper.bootstrap_warn_sigma_deg = 0.0  # (and the bootstrap warning, with its threshold at 0)
     res = _run(scene, tmp_path / "run", cfg)
@@ -702,11 +707,11 @@ def test_registration_trials_count_failures_only(scene, full_run, tmp_path, monk
     """The mapper's own trial count (mapper.max_reg_trials = 1 here): a vetoed first attempt uses up the
     view's only trial, so the main loop does not offer it again and the retry pass registers it; a doubtful
     pose that is put back (confident views first) is not a trial, so the main loop registers the view."""
-    import popesfm.sfm.mapper as m
+    import popesfm.sfm.register as register
 
     order = {v["name"]: v.get("registration_order", 0) for v in full_run.report["views"]}
     target = sorted((o, n) for n, o in order.items() if o)[len(order) // 3][1]
-    real_veto, seen = m._pose_veto, []
+    real_veto, seen = register.pose_veto, []
 
     def first_attempt_spoiled(run, v, min_agreement):
         if v.name == target and not seen:
@@ -716,7 +721,7 @@ def test_registration_trials_count_failures_only(scene, full_run, tmp_path, monk
             return "", 0.8  # passes the loose veto, below the confident agreement: put back
         return real_veto(run, v, min_agreement)
 
-    monkeypatch.setattr(m, "_pose_veto", first_attempt_spoiled)
+    monkeypatch.setattr(register, "pose_veto", first_attempt_spoiled)
     cfg = _fast_config()
     cfg.mapper.max_reg_trials = 1
     res = _run(scene, tmp_path / "run", cfg)

@@ -291,7 +291,7 @@ def test_stem_crop_gives_the_whole_canvas_embedding(seg, shape):
 def test_encoder_canvas_is_a_model_setting():
     """`--set models.encoder_canvas=512` reaches the segmenter (explicit params still win)."""
     from popesfm.config import apply_overrides
-    from popesfm.sfm.mapper import ReconstructConfig
+    from popesfm.sfm.config import ReconstructConfig
 
     cfg = ReconstructConfig()
     assert cfg.models.encoder_canvas == 1024
@@ -304,7 +304,7 @@ def test_encoder_canvas_is_a_model_setting():
 
 def test_a_bad_encoder_canvas_is_a_one_line_config_error():
     from popesfm.config import apply_overrides
-    from popesfm.sfm.mapper import ReconstructConfig
+    from popesfm.sfm.config import ReconstructConfig
 
     for bad in ("500", "448", "2048"):
         with pytest.raises(ValueError, match="models.encoder_canvas must be 512, 576"):
