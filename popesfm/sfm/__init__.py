@@ -1,1 +1,1 @@
-"""Incremental object-centric structure-from-motion (tracks, mapper, run state)."""
+"""Incremental object-centric structure-from-motion: the stages of :func:`popesfm.sfm.pipeline.reconstruct`, one module each."""

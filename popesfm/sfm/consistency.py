@@ -27,7 +27,7 @@ from ..geometry.twoview import _sampson, _skew
 class VerifiedPair:
     """The verified inlier matches of images ``a`` and ``b`` (COLMAP image ids): pixel coordinates (COLMAP
     convention) as the database holds them, i.e. in the frame of each image's camera in the model (the
-    prompt's on its centred canvas, ``mapper._centre_prompt_camera``)."""
+    prompt's on its centred canvas, :func:`popesfm.sfm.bootstrap.centre_prompt_camera`)."""
 
     a: int
     b: int

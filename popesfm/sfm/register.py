@@ -248,6 +248,8 @@ def failure_reason(run: RunState, v: View) -> str:
 
 
 def finalise_failures(run: RunState) -> None:
+    """Every view not registered at the end gets status "failed" and its precise reason (a registered view
+    the last filtering left without a pose too)."""
     for v in run.views:
         if v.status == "registered":
             if run.rec is not None and not run.rec.image(v.image_id).has_pose:  # filtered out later

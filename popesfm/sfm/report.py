@@ -7,13 +7,15 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from ..io import atomic_write_bytes
 from .state import write_model_atomic
 from .views import View
 
 if TYPE_CHECKING:
+    import pycolmap
+
     from .run import RunState
 
 log = logging.getLogger(__name__)
@@ -24,7 +26,7 @@ class ReconstructResult:
     """Summary of a run. ``reconstruction`` is the pycolmap model (cam_from_world poses, prompt frame)."""
 
     out_dir: Path
-    reconstruction: Any
+    reconstruction: pycolmap.Reconstruction
     report: dict
     num_registered: int
     num_views: int
