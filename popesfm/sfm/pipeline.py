@@ -12,7 +12,7 @@
                                                                               (register, silhouette, evict)
     retry      failed views x more registered views: match, append to the graph, register again (retry) [cached]
     refine     global GTSAM BA, retriangulate, filter; final polish           (refine)
-    report     failure reasons, points.ply, the model and report.json         (register, report)
+    report     failure reasons, points.ply, the model and report.json         (register, outputs, report)
 
 The correspondence graph, next-best-view selection (most visible 3-D points), PnP registration
 (LO-RANSAC + refinement, as ``pycolmap.estimate_and_refine_absolute_pose``), track continuation,
@@ -34,15 +34,16 @@ import sys
 from pathlib import Path
 
 from .bootstrap import bootstrap, centre_prompt_camera
-from .config import ReconstructConfig
+from .config import ReconstructConfig, config_dict
 from .evict import record_pair_consistency
 from .inputs import Inputs, input_digests, read_inputs
 from .masks import detect_objects, require_detections
 from .outdir import OutputFolderError, claim_output
+from .outputs import write_outputs
 from .pairs import match_pairs, verify_pairs
 from .refine import global_refine, polish
 from .register import finalise_failures, register_views
-from .report import ReconstructResult, write_outputs
+from .report import ReconstructResult
 from .resume import (
     cache_settings,
     check_cache_settings,
@@ -51,7 +52,7 @@ from .resume import (
     resume_model,
 )
 from .retry import retry_failed
-from .run import ReconstructError, start_run
+from .run import ReconstructError, RunState
 from .state import DamagedOutputError, OutputLayout
 
 log = logging.getLogger(__name__)
@@ -135,3 +136,24 @@ def checked_config(config: ReconstructConfig | None) -> ReconstructConfig:
     except ValueError as exc:
         raise ReconstructError(str(exc), code=2) from None
     return cfg
+
+
+def start_run(layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, prev: dict, observer=None) -> RunState:
+    """A :class:`RunState` for ``inputs`` in ``layout`` (``prev``: the report of the run a resume continues,
+    else {}); its report starts with the inputs and settings, and the observer hears of the views."""
+    run = RunState(layout, cfg, observer)
+    if prev:
+        run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
+        run.report["resumed"] = int(prev.get("resumed", 0))
+    p, views = inputs.prompt, inputs.views
+    run.prompt, run.views, run.all = p, views, [p] + views
+    run.report.update({"images_dir": str(inputs.images), "unreadable": inputs.problems, "warnings": inputs.warnings,
+                       "config": config_dict(cfg),
+                       "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
+                                      "prompt": p.intrinsics_source}})
+    if observer is not None:
+        try:
+            observer.on_start([v.name for v in views], p.name)
+        except Exception as exc:
+            log.warning("viewer: %s", exc)
+    return run

@@ -15,15 +15,12 @@ import dataclasses
 import logging
 import os
 import time
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from .config import ReconstructConfig, config_dict
+from .config import ReconstructConfig
 from .report import update_report
 from .state import OutputLayout, atomic_write_json, write_model_atomic
 from .views import View
-
-if TYPE_CHECKING:
-    from .inputs import Inputs
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +76,7 @@ class RunState:
 
     def write_report(self, finished: bool = False) -> None:
         """Bring ``report`` up to date (:func:`popesfm.sfm.report.update_report`) and write report.json."""
-        update_report(self, finished)
+        update_report(self.report, self.prompt, self.views, self.rec, self.t0, self.seconds, finished)
         atomic_write_json(self.layout.report, self.report)
 
     def checkpoint(self) -> None:
@@ -118,27 +115,6 @@ class RunState:
     @property
     def descriptor(self):
         return self.model("models").descriptor
-
-
-def start_run(layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, prev: dict, observer=None) -> RunState:
-    """A :class:`RunState` for ``inputs`` in ``layout`` (``prev``: the report of the run a resume continues,
-    else {}); its report starts with the inputs and settings, and the observer hears of the views."""
-    run = RunState(layout, cfg, observer)
-    if prev:
-        run.report["previous_seconds"] = float(prev.get("totals", {}).get("seconds", 0.0))
-        run.report["resumed"] = int(prev.get("resumed", 0))
-    p, views = inputs.prompt, inputs.views
-    run.prompt, run.views, run.all = p, views, [p] + views
-    run.report.update({"images_dir": str(inputs.images), "unreadable": inputs.problems, "warnings": inputs.warnings,
-                       "config": config_dict(cfg),
-                       "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
-                                      "prompt": p.intrinsics_source}})
-    if observer is not None:
-        try:
-            observer.on_start([v.name for v in views], p.name)
-        except Exception as exc:
-            log.warning("viewer: %s", exc)
-    return run
 
 
 def renew_mapper(run: RunState) -> None:
