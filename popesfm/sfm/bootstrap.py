@@ -17,13 +17,14 @@ import numpy as np
 from ..geometry.rotations import rotation_angle_deg
 from ..geometry.twoview import relative_pose
 from ..types import Matches
+from .pairs import PairMatches
 from .register import finalise_failures
 from .run import ReconstructError, RunState, bundle, mapper_options, tri_options
 
 log = logging.getLogger(__name__)
 
 
-def centre_prompt_camera(run: RunState, pair_matches: dict) -> None:
+def centre_prompt_camera(run: RunState, pair_matches: PairMatches) -> None:
     """Give the prompt a camera COLMAP accepts.  A crop's principal point lies outside the crop when the
     object is off the photo's centre (``cx_crop = (cx - x0) * scale < 0``), and an upscaled crop of a small
     object has a focal length of many crop widths; pycolmap calls such a camera bogus and its triangulator

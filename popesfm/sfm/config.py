@@ -184,5 +184,5 @@ def config_dict(cfg: ReconstructConfig) -> dict:
     out = {}
     for f in dataclasses.fields(cfg):
         val = getattr(cfg, f.name)
-        out[f.name] = dataclasses.asdict(val) if dataclasses.is_dataclass(val) else val
+        out[f.name] = dataclasses.asdict(val) if dataclasses.is_dataclass(val) and not isinstance(val, type) else val
     return out

@@ -8,6 +8,7 @@ correspondence graph.
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -47,7 +48,7 @@ def make_camera(model: str, width: int, height: int, K: np.ndarray, camera_id: i
     return cam
 
 
-def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches: dict[tuple[int, int], Matches],
+def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches: Mapping[tuple[int, int], Matches],
                    cell_size: float, min_inliers: int, max_error: float = 4.0) -> dict[tuple[int, int], PairStats]:
     """Write cameras, rigs, images, frames, quantised keypoints, matches and verified geometries.
 

@@ -10,16 +10,20 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import MutableMapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from ..types import Matches
+from .matching import MatchStore, match_views, select_pairs
 from .run import ReconstructError, RunState
 from .state import read_cached_npz
 
 log = logging.getLogger(__name__)
+
+PairMatches = MutableMapping[tuple[int, int], Matches]  # (i, j) view indices into ``run.all`` -> their matches
 
 
 @dataclass
@@ -32,10 +36,8 @@ class PairGraph:
     stats: dict
 
 
-def match_pairs(run: RunState) -> dict[tuple[int, int], Any]:
+def match_pairs(run: RunState) -> MatchStore:
     """Select pairs and match them on object crops (cached). Keys are indices into ``run.all``."""
-    from .matching import MatchStore, match_views, select_pairs
-
     mc = run.cfg.mapper
     active = [i for i, v in enumerate(run.all) if v.is_prompt or v.status == "detected"]
     descs = None
@@ -114,7 +116,7 @@ def saved_retry_pairs(run: RunState, active: list[int]) -> list[tuple[int, int]]
     return out
 
 
-def open_graph(run: RunState, db_path: Path, cameras: dict, pair_matches: dict) -> dict:
+def open_graph(run: RunState, db_path: Path, cameras: dict, pair_matches: PairMatches) -> dict:
     """(Re)write the database from ``pair_matches`` (in order) and load its correspondence graph."""
     import pycolmap
 
@@ -153,7 +155,7 @@ def sync_keypoints(rec, db) -> None:
             pts.append(pycolmap.Point2D(kp[k]))
 
 
-def verify_pairs(run: RunState, pair_matches: dict) -> PairGraph:
+def verify_pairs(run: RunState, pair_matches: PairMatches) -> PairGraph:
     """One camera per ``camera_key`` (the prompt's PINHOLE), the database of ``pair_matches`` with its
     verified two-view geometries, and the correspondence graph loaded (``run.db``, ``run.cache``); each view
     matched with the prompt records ``prompt_matches`` = [matches, verified]."""

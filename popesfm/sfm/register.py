@@ -97,7 +97,7 @@ def register_views(run: RunState, min_agreement: float | None = None, defer: boo
     while True:
         t = time.time()
         run.stage("next view")
-        nxt = [i for i in run.mapper.find_next_images(opts, False) if may_try(i)]
+        nxt: list[int] = [i for i in run.mapper.find_next_images(opts, False) if may_try(i)]
         registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
         fresh_completion.clear()
         if was_deferred:

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from .matching import match_views
-from .pairs import PairGraph, open_graph, retry_file, sync_keypoints
+from .pairs import PairGraph, PairMatches, open_graph, retry_file, sync_keypoints
 from .refine import global_refine
 from .register import register_views
 from .run import RunState, mapper_options, renew_mapper, tri_options
@@ -46,9 +46,9 @@ def retry_pairs(run: RunState, failed: list[int], matched) -> list[tuple[int, in
         if partners:
             p = max(partners)[1]
             cand.sort(key=lambda j: -float(dirs[j] @ dirs[p]))
-        elif run.descs is not None:
-            cand.sort(key=lambda j: -float(run.descs[f] @ run.descs[j]) / max(
-                float(np.linalg.norm(run.descs[f]) * np.linalg.norm(run.descs[j])), 1e-12))
+        elif (descs := run.descs) is not None:
+            cand.sort(key=lambda j: -float(descs[f] @ descs[j]) / max(
+                float(np.linalg.norm(descs[f]) * np.linalg.norm(descs[j])), 1e-12))
         else:
             cand.sort(key=lambda j: abs(j - f))
         for j in cand[: mc.retry_neighbors]:
@@ -58,7 +58,7 @@ def retry_pairs(run: RunState, failed: list[int], matched) -> list[tuple[int, in
     return out
 
 
-def retry_failed(run: RunState, pair_matches: dict, graph: PairGraph) -> None:
+def retry_failed(run: RunState, pair_matches: PairMatches, graph: PairGraph) -> None:
     """After the main loop: match the failed views to more registered views, append those pairs to the
     correspondence graph, register again; repeat while views get added (``mapper.retry_*``).
     ``pair_matches`` (the matched pairs, in order) and ``graph`` grow with the new pairs."""

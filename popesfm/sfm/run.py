@@ -17,6 +17,8 @@ import os
 import time
 from typing import Any
 
+import numpy as np
+
 from .config import ReconstructConfig
 from .report import update_report
 from .state import OutputLayout, atomic_write_json, write_model_atomic
@@ -45,19 +47,21 @@ class RunState:
         self.obs = observer
         self.t0 = time.time()
         self.report: dict[str, Any] = {}
-        self.prompt: View | None = None
+        self.prompt: View = None  # type: ignore[assignment]  # set from the inputs before any stage runs
         self.views: list[View] = []
         self.all: list[View] = []  # prompt first, then views (index = position in the database - 1)
-        self.rec = None
-        self.mapper = None
-        self.cache = None
+        # the pycolmap objects of the mapping (None until the stage that makes them: bootstrap or resume for
+        # the model and its mapper, verify_pairs for the database and its cache)
+        self.rec: Any = None  # pycolmap.Reconstruction
+        self.mapper: Any = None  # pycolmap.IncrementalMapper on rec and cache
+        self.cache: Any = None  # pycolmap.DatabaseCache: the correspondence graph
         self.seconds: dict[str, float] = {}
         # the models loaded so far, by kind (see :meth:`model`); a caller may put its own here beforehand
         self.loaded: dict[str, Any] = {}
         self._logged_stage: tuple[str, str | None] | None = None
-        self.descs = None  # global descriptors, one row per entry of ``all`` (None: not computed)
+        self.descs: np.ndarray | None = None  # global descriptors, one row per entry of ``all`` (None: not computed)
         self.pair_stats: dict = {}  # (i, j) -> database.PairStats of the current correspondence graph
-        self.db = None  # pycolmap.Database of the correspondence graph (cache/database.db)
+        self.db: Any = None  # pycolmap.Database of the correspondence graph (cache/database.db)
 
     # ---------------------------------------------------------------- helpers
     def stage(self, name: str, view: str | None = None, image=None, mask=None) -> None:
