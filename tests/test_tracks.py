@@ -16,8 +16,6 @@ def test_snap_quantisation_merges_nearby_points_and_ids_are_stable():
     kp = s.keypoints()
     np.testing.assert_allclose(kp[0], np.mean([[10.0, 10.0], [11.2, 11.1], [10.0, 10.0], [9.0, 9.5]], axis=0))
     np.testing.assert_allclose(kp[2], [100.5, 50.25])
-    assert s.lookup(np.array([[8.6, 9.0], [500.0, 500.0]])).tolist() == [0, -1]
-    assert len(s) == 3  # lookup adds nothing
     # a point on a cell border: snap keeps one id, the fixed grid splits it
     border = np.array([[7.9, 20.0], [8.1, 20.0]])
     assert len(set(KeypointStore(cell_size=4.0).add(border).tolist())) == 1

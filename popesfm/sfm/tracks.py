@@ -142,20 +142,6 @@ class KeypointStore:
         np.add.at(self._count, ids, 1)
         return ids
 
-    def lookup(self, kpts: np.ndarray) -> np.ndarray:
-        """Ids the (N, 2) keypoints would get, -1 where they would create a new id (nothing is added)."""
-        kpts = np.asarray(kpts, dtype=np.float64).reshape(-1, 2)
-        if self.quantise != "snap":
-            return np.array([self._index.get(int(k), -1) for k in self._cell_keys(kpts).tolist()], dtype=np.int64)
-        if not len(self._anchor):
-            return np.full(len(kpts), -1, np.int64)
-        if self._tree is None:
-            from scipy.spatial import cKDTree
-
-            self._tree = cKDTree(self._anchor)
-        d, j = self._tree.query(kpts, distance_upper_bound=0.5 * self.cell_size)
-        return np.where(np.isfinite(d), j, -1).astype(np.int64)
-
     def keypoints(self) -> np.ndarray:
         """(N, 2) position of every id (row = id), COLMAP pixels."""
         if self.position == "mean" or self.quantise == "exact":
