@@ -16,9 +16,10 @@ Sim(3) alignment to ground truth (% of the camera distance).  "start" is the tri
 
 Usage (writes the markdown table to --out and prints it)::
 
-    .venv/bin/python pipelines/bench_bundle.py --out out/bench_bundle.md
-    .venv/bin/python pipelines/bench_bundle.py --problems 20x2000,80x4000 --seeds 0,1
+    python -m pipelines.bench_bundle --out out/bench_bundle.md
+    python -m pipelines.bench_bundle --problems 20x2000,80x4000 --seeds 0,1
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,12 +32,11 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from popesfm.eval.metrics import ate
+from popesfm.geometry.bundle import BundleConfig, bundle_adjust, make_synthetic_problem
+from popesfm.geometry.triangulate import gather_observations, observation_errors
 
-from popesfm.eval.metrics import ate  # noqa: E402
-from popesfm.geometry.bundle import BundleConfig, bundle_adjust, make_synthetic_problem  # noqa: E402
-from popesfm.geometry.triangulate import gather_observations, observation_errors  # noqa: E402
+from .datasets import ROOT
 
 RADIUS = 4.0
 
@@ -96,8 +96,9 @@ def main(argv: list[str] | None = None) -> int:
     for spec in args.problems.split(","):
         n_img, n_pts = (int(v) for v in spec.lower().split("x"))
         for seed in (int(s) for s in args.seeds.split(",")):
-            prob = make_synthetic_problem(num_images=n_img, num_points=n_pts, noise_px=0.5, outlier_fraction=0.02,
-                                          seed=seed)
+            prob = make_synthetic_problem(
+                num_images=n_img, num_points=n_pts, noise_px=0.5, outlier_fraction=0.02, seed=seed
+            )
             n_obs = prob.rec.compute_num_observations()
             label = f"{n_img} cams, {prob.rec.num_points3D()} pts, {n_obs} obs (seed {seed})"
             rows.append((label, "ground truth (noise floor)", float("nan"), "", measure(prob.gt, prob)))
@@ -108,20 +109,25 @@ def main(argv: list[str] | None = None) -> int:
                 rows.append((label, name, sec, note, measure(rec, prob)))
                 print(f"{label} | {name}: {sec:.2f} s {note}", file=sys.stderr, flush=True)
 
-    head = ("| problem | solver | seconds | RMSE px | median px | inlier RMSE px | rel. rotation err deg "
-            "| centre err % |\n|---|---|---|---|---|---|---|---|")
+    head = (
+        "| problem | solver | seconds | RMSE px | median px | inlier RMSE px | rel. rotation err deg "
+        "| centre err % |\n|---|---|---|---|---|---|---|---|"
+    )
     lines = [head]
     for label, name, sec, note, m in rows:
         s = "—" if np.isnan(sec) else (f"{sec:.2f}" + (f" ({note})" if note else ""))
-        lines.append(f"| {label} | {name} | {s} | {m['rmse']:.3f} | {m['median']:.3f} | {m['inlier_rmse']:.3f} "
-                     f"| {m['rel_rot_deg']:.4f} | {m['centre_pct']:.3f} |")
+        lines.append(
+            f"| {label} | {name} | {s} | {m['rmse']:.3f} | {m['median']:.3f} | {m['inlier_rmse']:.3f} "
+            f"| {m['rel_rot_deg']:.4f} | {m['centre_pct']:.3f} |"
+        )
     from importlib.metadata import version
 
     machine = f"{platform.machine()}, {__import__('os').cpu_count()} CPUs, Python {platform.python_version()}"
-    text = (f"Command: `.venv/bin/python pipelines/bench_bundle.py --problems {args.problems} --seeds {args.seeds} "
-            f"--huber {args.huber:g} --max-iterations {args.max_iterations}`  \n"
-            f"pycolmap {pycolmap.__version__}, gtsam {version('gtsam')}; {machine}\n\n"
-            + "\n".join(lines) + "\n")
+    text = (
+        f"Command: `python -m pipelines.bench_bundle --problems {args.problems} --seeds {args.seeds} "
+        f"--huber {args.huber:g} --max-iterations {args.max_iterations}`  \n"
+        f"pycolmap {pycolmap.__version__}, gtsam {version('gtsam')}; {machine}\n\n" + "\n".join(lines) + "\n"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(text)
     print(text)

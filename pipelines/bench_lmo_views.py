@@ -2,10 +2,11 @@
 
 Per LM-O object (BOP scene 000002; see ../shared/data/README.md): the frames in which the object is at least
 ``--min-visib`` visible (BOP ``visib_fract``); one of them (the middle one in frame order) is the prompt,
-cropped to the object's ``bbox_visib`` enlarged 30 % (``lmo_pairs.prompt_crop``, 512 px, crop intrinsics);
+cropped to the object's ``bbox_visib`` enlarged 30 % (``datasets.prompt_crop``, 512 px, crop intrinsics);
 16 others, evenly spread in frame order over those within ``--max-angle`` (40) degrees of GT rotation from
 the prompt (widened in 10-degree steps where fewer qualify), are the views, and the N-view sets (N = 2, 4, 8,
-16) are evenly spaced subsets of those 16 (nested): the same range of viewpoints, covered more densely.  Only the object's pixels are used: each frame's object mask is
+16) are evenly spaced subsets of those 16 (nested): the same range of viewpoints, covered more densely.
+Only the object's pixels are used: each frame's object mask is
 **rendered from the CAD model at the GT pose** (``models_eval``; painter's algorithm over every annotated
 object of the frame, so annotated occluders are cut out; the unannotated benchvise and cables are not) and
 given to both methods (popesfm ``--masks``; COLMAP ``mask_path``).  The true intrinsics are given.
@@ -21,60 +22,21 @@ Metrics (the objects moved during the recording, so only object-relative poses a
 
 Writes a markdown table (``--out``), a JSON file beside it and a PNG plot (``--plot``).
 
-    python pipelines/bench_lmo_views.py --objects 1,5,6,8,9,10,11,12 --out docs/... --plot docs/lmo_views.png
+    python -m pipelines.bench_lmo_views --out /tmp/lmov/results.md --plot docs/lmo_views.png
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from lmo_pairs import OBJECTS, LmoPair, load_lmo, prompt_crop, symmetric_rotation_error  # noqa: E402
-
-from popesfm.eval.metrics import rotation_error  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-LMO = ROOT.parent / "shared" / "data" / "lmo"
-_MESHES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _mesh(obj_id: int):
-    if obj_id not in _MESHES:
-        import open3d as o3d
-
-        m = o3d.io.read_triangle_mesh(str(LMO / "models_eval" / f"obj_{obj_id:06d}.ply"))
-        _MESHES[obj_id] = (np.asarray(m.vertices), np.asarray(m.triangles))
-    return _MESHES[obj_id]
-
-
-def visible_mask(data, frame: int, obj_id: int, shape: tuple[int, int]) -> np.ndarray:
-    """The object's visible pixels in ``frame``: every annotated object's CAD triangles filled far to near
-    (painter's algorithm, per-triangle mean depth) with its id; the pixels left with ``obj_id``."""
-    K = data.K[frame]
-    tris, ids, depth = [], [], []
-    for oid, inst in data.instances[frame].items():
-        V, F = _mesh(oid)
-        Xc = V @ inst.R.T + inst.t
-        if np.any(Xc[:, 2] <= 1.0):
-            continue
-        uv = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] - 0.5  # OpenCV pixel centres
-        tris.append(np.round(uv[F] * 16).astype(np.int32))
-        depth.append(Xc[F, 2].mean(axis=1))
-        ids.append(np.full(len(F), oid, np.int32))
-    tris, ids, depth = np.concatenate(tris), np.concatenate(ids), np.concatenate(depth)
-    label = np.zeros(shape, np.uint8)
-    for k in np.argsort(-depth):
-        cv2.fillConvexPoly(label, tris[k], int(ids[k]), lineType=cv2.LINE_8, shift=4)
-    return label == obj_id
+from .datasets import LMO, OBJECTS, LmoPair, kstr, load_lmo, prompt_crop, symmetric_rotation_error, visible_mask
 
 
 def pick_frames(data, obj_id: int, min_visib: float, n_views: int, max_angle: float) -> tuple[int, list[int], float]:
@@ -114,8 +76,18 @@ def prepare(data, obj_id: int, prompt_frame: int, views: list[int], root: Path) 
         m = visible_mask(data, f, obj_id, (480, 640))
         cv2.imwrite(str(root / "masks" / f"{f:06d}.png"), m.astype(np.uint8) * 255)
     inst = data.instances[prompt_frame][obj_id]
-    pair = LmoPair(id="prompt", obj_id=obj_id, frame_a=prompt_frame, frame_b=prompt_frame, R_gt=np.eye(3),
-                   t_gt=np.zeros(3), angle_gt=0.0, bin=0, box_a=inst.box_visib.copy(), box_b=inst.box_visib.copy())
+    pair = LmoPair(
+        id="prompt",
+        obj_id=obj_id,
+        frame_a=prompt_frame,
+        frame_b=prompt_frame,
+        R_gt=np.eye(3),
+        t_gt=np.zeros(3),
+        angle_gt=0.0,
+        bin=0,
+        box_a=inst.box_visib.copy(),
+        box_b=inst.box_visib.copy(),
+    )
     c = prompt_crop(data, pair)
     img = load_image(data.image_path(prompt_frame))
     m = visible_mask(data, prompt_frame, obj_id, img.shape[:2])
@@ -125,18 +97,25 @@ def prepare(data, obj_id: int, prompt_frame: int, views: list[int], root: Path) 
     return {"K": data.K[views[0]], "prompt_K": np.asarray(c.K, float)}
 
 
-def _kstr(K) -> str:
-    return f"{K[0, 0]:.6f},{K[1, 1]:.6f},{K[0, 2]:.6f},{K[1, 2]:.6f}"
-
-
 def _pair(data, obj_id, fa, fb) -> LmoPair:
     a = data.instances[fa][obj_id]
-    return LmoPair(id="", obj_id=obj_id, frame_a=fa, frame_b=fb, R_gt=np.eye(3), t_gt=np.zeros(3), angle_gt=0.0,
-                   bin=0, box_a=a.box_visib, box_b=data.instances[fb][obj_id].box_visib)
+    return LmoPair(
+        id="",
+        obj_id=obj_id,
+        frame_a=fa,
+        frame_b=fb,
+        R_gt=np.eye(3),
+        t_gt=np.zeros(3),
+        angle_gt=0.0,
+        bin=0,
+        box_a=a.box_visib,
+        box_b=data.instances[fb][obj_id].box_visib,
+    )
 
 
-def score(data, obj_id: int, prompt_frame: int, views: list[int], poses: dict[int, np.ndarray],
-          with_prompt: bool) -> dict:
+def score(
+    data, obj_id: int, prompt_frame: int, views: list[int], poses: dict[int, np.ndarray], with_prompt: bool
+) -> dict:
     """``poses``: frame -> R cam_from_world (world = prompt camera when ``with_prompt``)."""
     out: dict = {"registered": len(poses), "views": len(views)}
     if with_prompt:
@@ -146,7 +125,7 @@ def score(data, obj_id: int, prompt_frame: int, views: list[int], poses: dict[in
     reg = sorted(poses)
     pe = []
     for i, fa in enumerate(reg):
-        for fb in reg[i + 1:]:
+        for fb in reg[i + 1 :]:
             pe.append(symmetric_rotation_error(data, _pair(data, obj_id, fa, fb), poses[fb] @ poses[fa].T))
     out["pairwise_median"] = float(np.median(pe)) if pe else float("nan")
     return out
@@ -178,8 +157,16 @@ def run_popesfm(root: Path, info: dict, out: Path, seed_cache: Path | None) -> t
         shutil.copytree(seed_cache, out / "cache" / "matches")
     t = time.time()
     try:
-        res = reconstruct(root / "images", root / "prompt.png", out, ReconstructConfig(), intrinsics=_kstr(info["K"]),
-                          prompt_intrinsics=_kstr(info["prompt_K"]), masks=root / "masks", resume=True)
+        res = reconstruct(
+            root / "images",
+            root / "prompt.png",
+            out,
+            ReconstructConfig(),
+            intrinsics=kstr(info["K"]),
+            prompt_intrinsics=kstr(info["prompt_K"]),
+            masks=root / "masks",
+            resume=True,
+        )
     except ReconstructError as exc:
         return {}, {"error": str(exc), "seconds": time.time() - t}
     poses = {}
@@ -207,7 +194,7 @@ def run_colmap(root: Path, info: dict, out: Path) -> tuple[dict[int, np.ndarray]
     for n in names:  # COLMAP reads mask_path/NAME.png (0 = ignore)
         shutil.copy(root / "masks" / (Path(n).stem + ".png"), mdir / (n + ".png"))
     ro.mask_path = str(mdir)
-    from bench_reconstruct import colmap_sift_mapping
+    from .bench_reconstruct import colmap_sift_mapping
 
     try:
         recs = colmap_sift_mapping(out / "database.db", root / "images", names, ro, out / "sparse")
@@ -216,7 +203,9 @@ def run_colmap(root: Path, info: dict, out: Path) -> tuple[dict[int, np.ndarray]
     if not recs:
         return {}, {"error": "no model", "seconds": time.time() - t}
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    poses = {int(Path(im.name).stem): im.cam_from_world().rotation.matrix() for im in rec.images.values() if im.has_pose}
+    poses = {
+        int(Path(im.name).stem): im.cam_from_world().rotation.matrix() for im in rec.images.values() if im.has_pose
+    }
     return poses, {"seconds": time.time() - t}
 
 
@@ -244,9 +233,15 @@ def main(argv=None) -> int:
             root = work / f"o{obj:02d}" / f"n{n:02d}" / "data"
             info = prepare(data, obj, prompt, views, root)
             gt_angles = [symmetric_rotation_error(data, _pair(data, obj, prompt, f), np.eye(3)) for f in views]
-            base = {"object": OBJECTS[obj], "obj_id": obj, "n": n, "prompt_frame": prompt, "frames": views,
-                    "max_angle": max_angle,
-                    "gt_prompt_angle_median": float(np.median(gt_angles))}
+            base = {
+                "object": OBJECTS[obj],
+                "obj_id": obj,
+                "n": n,
+                "prompt_frame": prompt,
+                "frames": views,
+                "max_angle": max_angle,
+                "gt_prompt_angle_median": float(np.median(gt_angles)),
+            }
             for m in methods:
                 print(f"[{OBJECTS[obj]} n={n}] {m} ...", flush=True)
                 if m == "popesfm":
@@ -279,18 +274,23 @@ def _f(x, nd=1) -> str:
 
 
 def write_table(results: list[dict], path: Path) -> None:
-    rows = ["| object | N | popesfm registered | popesfm prompt-rel median (deg) | identity prompt-rel median | "
-            "popesfm pairwise median | colmap registered | colmap pairwise median | identity pairwise median | "
-            "popesfm s |", "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| object | N | popesfm registered | popesfm prompt-rel median (deg) | identity prompt-rel median | "
+        "popesfm pairwise median | colmap registered | colmap pairwise median | identity pairwise median | "
+        "popesfm s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     key = {}
     for r in results:
         key.setdefault((r["object"], r["n"]), {})[r["method"]] = r
     for (obj, n), d in key.items():
         p, c, i = d.get("popesfm", {}), d.get("colmap", {}), d.get("identity", {})
-        rows.append(f"| {obj} | {n} | {p.get('registered', '-')}/{n} | {_f(p.get('prompt_rel_median'))} | "
-                    f"{_f(i.get('prompt_rel_median'))} | {_f(p.get('pairwise_median'))} | "
-                    f"{c.get('registered', '-')}/{n} | {_f(c.get('pairwise_median'))} | {_f(i.get('pairwise_median'))} | "
-                    f"{_f(p.get('seconds'), 0)} |")
+        rows.append(
+            f"| {obj} | {n} | {p.get('registered', '-')}/{n} | {_f(p.get('prompt_rel_median'))} | "
+            f"{_f(i.get('prompt_rel_median'))} | {_f(p.get('pairwise_median'))} | "
+            f"{c.get('registered', '-')}/{n} | {_f(c.get('pairwise_median'))} | {_f(i.get('pairwise_median'))} | "
+            f"{_f(p.get('seconds'), 0)} |"
+        )
     path.write_text("\n".join(rows) + "\n")
     print("\n".join(rows))
 

@@ -8,7 +8,7 @@ Matchers (``bench_matchers``):
   homographies (rotation up to 30 deg, scale 0.7-1.3, perspective). Reported: matches per pair, precision
   (fraction of matches within 3 px of the true homography) and the median corner error of the homography
   fitted to the matches (``cv2.findHomography``, RANSAC, 3 px). Trivial baseline: the identity homography.
-* **LM-O crops** (``--lmo-pairs``, POPE's "paper" protocol of ``pipelines/lmo_pairs.py``: one object, GT
+* **LM-O crops** (``--lmo-pairs``, POPE's "paper" protocol of ``pipelines.datasets``: one object, GT
   relative rotation in 0-30 deg, both instances >= 70 % visible): prompt = frame a's ``bbox_visib``
   enlarged 30 %, square, 512 px; target = the same crop of frame b around its GT ``bbox_visib``; matches are
   restricted to the object's CAD silhouette rendered at the GT pose (the objects moved during the recording,
@@ -23,9 +23,10 @@ Pose convention: ``X_b = R X_a + t`` (camera a = prompt, camera b = target, Open
 
 Usage (writes the markdown table to --out and prints it)::
 
-    .venv/bin/python pipelines/bench_models.py --out /tmp/bench_models.md
-    .venv/bin/python pipelines/bench_models.py --backends sift,xfeat --lmo-pairs 8 --device cuda
+    python -m pipelines.bench_models --out /tmp/bench_models.md
+    python -m pipelines.bench_models --backends sift,xfeat --lmo-pairs 8 --device cuda
 """
+
 from __future__ import annotations
 
 import os
@@ -36,17 +37,14 @@ import argparse
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "pipelines"))
+from .datasets import LMO, load_lmo, make_pairs, object_silhouette, symmetric_rotation_error
 
-DEFAULT_LMO = ROOT.parent / "shared" / "data" / "lmo"
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket")
 _T = np.array([[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1.0]])  # COLMAP -> OpenCV pixel coordinates: p_cv = p - 0.5
 
@@ -102,39 +100,16 @@ def fit_homography(m) -> np.ndarray | None:
 # ----------------------------------------------------------------------------------------------------
 # LM-O crop pairs
 # ----------------------------------------------------------------------------------------------------
-_MESHES: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def object_silhouette(root: Path, obj_id: int, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-                      shape: tuple[int, int]) -> np.ndarray:
-    """(H, W) bool silhouette of the CAD model (``models_eval``, mm) at pose ``X_cam = R X_obj + t``, K in COLMAP
-    pixels (occluders ignored: the full silhouette)."""
-    if obj_id not in _MESHES:
-        import open3d as o3d
-
-        mesh = o3d.io.read_triangle_mesh(str(root / "models_eval" / f"obj_{obj_id:06d}.ply"))
-        _MESHES[obj_id] = (np.asarray(mesh.vertices), np.asarray(mesh.triangles))
-    V, F = _MESHES[obj_id]
-    Xc = V @ R.T + t
-    uv = Xc[:, :2] / Xc[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] - 0.5  # OpenCV pixel centres
-    mask = np.zeros(shape, np.uint8)
-    polys = np.round(uv[F] * 16).astype(np.int32)  # 4 fractional bits
-    for tri in polys:  # one convex fill per triangle (fillPoly of many overlapping polygons leaves holes)
-        cv2.fillConvexPoly(mask, tri, 1, lineType=cv2.LINE_8, shift=4)
-    return mask.astype(bool)
-
-
 def lmo_crop_pairs(root: Path, n: int, protocol: str = "paper"):
     """``n`` pairs of the POPE "paper" protocol, spread over objects and rotation bins: (pair, prompt, target).
 
     Prompt and target are :class:`popesfm.types.Crop` with the object's CAD silhouette as ``mask``.
     """
-    import lmo_pairs as L
     from popesfm.crop import make_crop
     from popesfm.io import load_image
 
-    data = L.load_lmo(root)
-    pairs = L.make_pairs(data, protocol=protocol, pairs_per_bin=1, seed=0)
+    data = load_lmo(root)
+    pairs = make_pairs(data, protocol=protocol, pairs_per_bin=1, seed=0)
     if n < len(pairs):
         pairs = [pairs[int(i)] for i in np.linspace(0, len(pairs) - 1, n).round()]
     out = []
@@ -142,8 +117,7 @@ def lmo_crop_pairs(root: Path, n: int, protocol: str = "paper"):
         crops = []
         for frame, box in ((p.frame_a, p.box_a), (p.frame_b, p.box_b)):
             img = load_image(data.image_path(frame))
-            inst = data.instances[frame][p.obj_id]
-            sil = object_silhouette(root, p.obj_id, data.K[frame], inst.R, inst.t, img.shape[:2])
+            sil = object_silhouette(data, frame, p.obj_id, img.shape[:2])
             crops.append(make_crop(img, box, K=data.K[frame], size=512, mask=sil, enlarge=1.3, square=True))
         out.append((p, crops[0], crops[1]))
     return data, out
@@ -196,15 +170,22 @@ def bench_matchers(args) -> str:
     lmo_data, lmo = (None, [])
     if args.lmo_pairs > 0 and Path(args.lmo).is_dir():
         lmo_data, lmo = lmo_crop_pairs(Path(args.lmo), args.lmo_pairs, args.protocol)
-    import lmo_pairs as L
-
-    ident_syn = [corner_error(np.eye(3), H, 640, 480) for _, _, H in syn[:args.synthetic_pairs]]
-    ident_lmo = [L.symmetric_rotation_error(lmo_data, p, np.eye(3)) for p, _, _ in lmo]
+    ident_syn = [corner_error(np.eye(3), H, 640, 480) for _, _, H in syn[: args.synthetic_pairs]]
+    ident_lmo = [symmetric_rotation_error(lmo_data, p, np.eye(3)) for p, _, _ in lmo]
     # chance level of the precisions: random point pairs (inside the masks on LM-O)
     rng = np.random.default_rng(args.seed)
-    rand_syn = [float(np.mean(np.linalg.norm(apply_h(H, rng.uniform([0, 0], [640, 480], (2000, 2)))
-                                             - rng.uniform([0, 0], [640, 480], (2000, 2)), axis=1) < 3))
-                for _, _, H in syn[:args.synthetic_pairs]]
+    rand_syn = [
+        float(
+            np.mean(
+                np.linalg.norm(
+                    apply_h(H, rng.uniform([0, 0], [640, 480], (2000, 2))) - rng.uniform([0, 0], [640, 480], (2000, 2)),
+                    axis=1,
+                )
+                < 3
+            )
+        )
+        for _, _, H in syn[: args.synthetic_pairs]
+    ]
     rand_lmo = []
     for p, prompt, target in lmo:
         pts = []
@@ -214,8 +195,9 @@ def bench_matchers(args) -> str:
             i = rng.integers(0, len(xs), 2000)
             pts.append(np.c_[xs[i], ys[i]] + rng.uniform(0, 1, (2000, 2)))
         rm = Matches(pts[0], pts[1], np.ones(2000))
-        ep = epipolar_errors(rm, prompt.K, target.K, p.R_gt, p.t_gt,
-                             (float(np.mean(prompt.scale)), float(np.mean(target.scale))))
+        ep = epipolar_errors(
+            rm, prompt.K, target.K, p.R_gt, p.t_gt, (float(np.mean(prompt.scale)), float(np.mean(target.scale)))
+        )
         rand_lmo.append(float(np.mean(ep < 3.0)))
     rows = []
     for name in names:
@@ -238,14 +220,17 @@ def bench_matchers(args) -> str:
             times.append(time.perf_counter() - t0)
         row["s_per_call"] = float(np.median(times)) if times else float("nan")
         nm, prec, cerr = [], [], []
-        for img0, img1, H in syn[:args.synthetic_pairs]:
+        for img0, img1, H in syn[: args.synthetic_pairs]:
             m = matcher.match(img0, img1)
             nm.append(len(m))
             err = np.linalg.norm(apply_h(H, m.kpts0) - m.kpts1, axis=1) if len(m) else np.zeros(0)
             prec.append(float(np.mean(err < 3.0)) if len(m) else 0.0)
             cerr.append(corner_error(fit_homography(m), H, 640, 480))
-        row.update(syn_matches=np.mean(nm) if nm else np.nan, syn_prec=np.mean(prec) if prec else np.nan,
-                   syn_cerr=np.median(cerr) if cerr else np.nan)
+        row.update(
+            syn_matches=np.mean(nm) if nm else np.nan,
+            syn_prec=np.mean(prec) if prec else np.nan,
+            syn_cerr=np.median(cerr) if cerr else np.nan,
+        )
         errs, nml, tl, eprec, ncorrect = [], [], [], [], []
         for p, prompt, target in lmo:
             t0 = time.perf_counter()
@@ -260,22 +245,37 @@ def bench_matchers(args) -> str:
             pose = essential_pose(m, prompt.K, target.K, args.ransac_px, sc)
             if args.save_matches:
                 args.save_matches.mkdir(parents=True, exist_ok=True)
-                np.savez(args.save_matches / f"{name}_{p.id}.npz", kpts0=m.kpts0, kpts1=m.kpts1,
-                         confidence=m.confidence, K0=prompt.K, K1=target.K, s0=prompt.scale, s1=target.scale)
-            errs.append(L.symmetric_rotation_error(lmo_data, p, None if pose is None else pose[0]))
+                np.savez(
+                    args.save_matches / f"{name}_{p.id}.npz",
+                    kpts0=m.kpts0,
+                    kpts1=m.kpts1,
+                    confidence=m.confidence,
+                    K0=prompt.K,
+                    K1=target.K,
+                    s0=prompt.scale,
+                    s1=target.scale,
+                )
+            errs.append(symmetric_rotation_error(lmo_data, p, None if pose is None else pose[0]))
         if lmo:
             e = np.asarray(errs)
-            row.update(lmo_med=float(np.median(e)), lmo_acc15=float(np.mean(e < 15)), lmo_acc30=float(np.mean(e < 30)),
-                       lmo_matches=float(np.mean(nml)), lmo_s=float(np.median(tl)), lmo_eprec=float(np.mean(eprec)),
-                       lmo_correct=float(np.median(ncorrect)), per_pair_prec=np.asarray(eprec),
-                       per_pair_correct=np.asarray(ncorrect))
+            row.update(
+                lmo_med=float(np.median(e)),
+                lmo_acc15=float(np.mean(e < 15)),
+                lmo_acc30=float(np.mean(e < 30)),
+                lmo_matches=float(np.mean(nml)),
+                lmo_s=float(np.median(tl)),
+                lmo_eprec=float(np.mean(eprec)),
+                lmo_correct=float(np.median(ncorrect)),
+                per_pair_prec=np.asarray(eprec),
+                per_pair_correct=np.asarray(ncorrect),
+            )
         rows.append(row)
         print(f"{name}: {row}", flush=True)
 
     lines = [
-        f"| backend | s / call 640x480 | load s | synthetic: matches | precision @3px | H corner err (px) "
-        f"| LM-O: matches | epipolar precision @3px | correct matches (median) | median rot err (deg) | Acc@15 "
-        f"| Acc@30 | s / pair |",
+        "| backend | s / call 640x480 | load s | synthetic: matches | precision @3px | H corner err (px) "
+        "| LM-O: matches | epipolar precision @3px | correct matches (median) | median rot err (deg) | Acc@15 "
+        "| Acc@30 | s / pair |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
 
@@ -290,8 +290,10 @@ def bench_matchers(args) -> str:
             f"| {r['name']} | {f(r['s_per_call'], '.3f')} | {f(r['load_s'], '.1f')} | {f(r['syn_matches'], '.0f')} "
             f"| {f(r['syn_prec'], '.3f')} | {f(r['syn_cerr'], '.2f')} | {f(r.get('lmo_matches'), '.0f')} "
             f"| {f(r.get('lmo_eprec'), '.3f')} | {f(r.get('lmo_correct'), '.0f')} | {f(r.get('lmo_med'), '.1f')} "
-            f"| {f(r.get('lmo_acc15'), '.2f')} | {f(r.get('lmo_acc30'), '.2f')} | {f(r.get('lmo_s'), '.3f')} |")
+            f"| {f(r.get('lmo_acc15'), '.2f')} | {f(r.get('lmo_acc30'), '.2f')} | {f(r.get('lmo_s'), '.3f')} |"
+        )
     if args.synthetic_pairs or lmo:
+
         def agg(values, fn, fmt):
             return f(float(fn(np.asarray(values))), fmt) if len(values) else "-"
 
@@ -300,21 +302,26 @@ def bench_matchers(args) -> str:
             f"| {agg(rand_syn, np.mean, '.3f')} | {agg(ident_syn, np.median, '.2f')} | "
             f"| {agg(rand_lmo, np.mean, '.3f')} | | {agg(ident_lmo, np.median, '.1f')} "
             f"| {agg(ident_lmo, lambda e: np.mean(e < 15), '.2f')} "
-            f"| {agg(ident_lmo, lambda e: np.mean(e < 30), '.2f')} | |")
+            f"| {agg(ident_lmo, lambda e: np.mean(e < 30), '.2f')} | |"
+        )
     # paired comparison over the LM-O pairs (same pairs for every backend)
     done = [r for r in rows if "per_pair_prec" in r]
     paired = []
     for i, a in enumerate(done):
-        for b in done[i + 1:]:
+        for b in done[i + 1 :]:
             d = a["per_pair_prec"] - b["per_pair_prec"]
             boot = [np.mean(d[rng.integers(0, len(d), len(d))]) for _ in range(2000)]
             more = np.mean(a["per_pair_correct"] > b["per_pair_correct"])
-            paired.append(f"- {a['name']} - {b['name']}: epipolar precision {np.mean(d):+.3f} (bootstrap 95 % CI "
-                          f"{np.percentile(boot, 2.5):+.3f}..{np.percentile(boot, 97.5):+.3f}), higher on "
-                          f"{np.mean(d > 0):.0%} of the pairs; more correct matches on {more:.0%}")
-    note = (f"{args.synthetic_pairs} synthetic homography pairs (seed {args.seed}), {len(lmo)} LM-O pairs "
-            f"({args.protocol} protocol, {'whole crops' if args.no_masks else 'matches inside the CAD silhouettes'})"
-            + ("" if lmo else " [LM-O data not found: skipped]"))
+            paired.append(
+                f"- {a['name']} - {b['name']}: epipolar precision {np.mean(d):+.3f} (bootstrap 95 % CI "
+                f"{np.percentile(boot, 2.5):+.3f}..{np.percentile(boot, 97.5):+.3f}), higher on "
+                f"{np.mean(d > 0):.0%} of the pairs; more correct matches on {more:.0%}"
+            )
+    note = (
+        f"{args.synthetic_pairs} synthetic homography pairs (seed {args.seed}), {len(lmo)} LM-O pairs "
+        f"({args.protocol} protocol, {'whole crops' if args.no_masks else 'matches inside the CAD silhouettes'})"
+        + ("" if lmo else " [LM-O data not found: skipped]")
+    )
     text = "\n".join(lines) + "\n\n" + note + "\n"
     if paired:
         text += "\nPaired over the LM-O pairs:\n\n" + "\n".join(paired) + "\n"
@@ -331,9 +338,11 @@ def machine_line(device: str) -> str:
 
     dev = get_device(device)
     gpu = f", GPU {torch.cuda.get_device_name(0)}" if dev.startswith("cuda") else ""
-    return (f"device {dev}{gpu}; {os.cpu_count()} CPU cores ({platform.processor() or platform.machine()}), "
-            f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads, "
-            f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
+    return (
+        f"device {dev}{gpu}; {os.cpu_count()} CPU cores ({platform.processor() or platform.machine()}), "
+        f"torch {torch.__version__}, {torch.get_num_threads()} intra-op threads, "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
+    )
 
 
 def main(argv=None) -> int:
@@ -345,10 +354,11 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed calls after the warm-up")
     ap.add_argument("--synthetic-pairs", type=int, default=6)
     ap.add_argument("--lmo-pairs", type=int, default=16)
-    ap.add_argument("--protocol", default="paper", help="LM-O pair protocol of lmo_pairs.py: paper | wide")
-    ap.add_argument("--lmo", type=Path, default=DEFAULT_LMO, help="../shared/data/lmo")
-    ap.add_argument("--ransac-px", type=float, default=1.0,
-                    help="LM-O essential-matrix RANSAC threshold in original-image pixels")
+    ap.add_argument("--protocol", default="paper", help="LM-O pair protocol of pipelines.datasets: paper | wide")
+    ap.add_argument("--lmo", type=Path, default=LMO, help="../shared/data/lmo")
+    ap.add_argument(
+        "--ransac-px", type=float, default=1.0, help="LM-O essential-matrix RANSAC threshold in original-image pixels"
+    )
     ap.add_argument("--save-matches", type=Path, default=None, help="save the LM-O matches here (npz)")
     ap.add_argument("--no-masks", action="store_true", help="LM-O: match whole crops (default: object masks)")
     ap.add_argument("--seed", type=int, default=0)
@@ -364,9 +374,12 @@ def main(argv=None) -> int:
         if kind not in KINDS:
             ap.error(f"unknown kind {kind!r}; known: {', '.join(KINDS)}")
         parts.append(f"### {kind}s\n\n" + KINDS[kind](args))
-    cmd = "python pipelines/bench_models.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = (f"Command: `{cmd.strip()}`\n\nMachine: {machine_line(args.device)}\n\n" + "\n".join(parts)
-            + f"\nTotal benchmark time {time.perf_counter() - t0:.0f} s.\n")
+    cmd = "python -m pipelines.bench_models " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = (
+        f"Command: `{cmd.strip()}`\n\nMachine: {machine_line(args.device)}\n\n"
+        + "\n".join(parts)
+        + f"\nTotal benchmark time {time.perf_counter() - t0:.0f} s.\n"
+    )
     print(text)
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

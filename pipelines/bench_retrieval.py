@@ -17,30 +17,24 @@ enlarged 30 %; ``sam-pool`` pools the full frame's MobileSAM embedding instead),
 
 Usage::
 
-    .venv/bin/python pipelines/bench_retrieval.py --out /tmp/bench_retrieval.md
+    python -m pipelines.bench_retrieval --out /tmp/bench_retrieval.md
 """
+
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from bench_segment import DEFAULT_DATA, box_iou, load_lmo_scene, load_rgb  # noqa: E402
-
-OBJ_NAMES = {1: "ape", 5: "can", 6: "cat", 8: "driller", 9: "duck", 10: "eggbox", 11: "glue", 12: "holepuncher"}
+from .datasets import LMO, OBJECTS, box_iou_matrix, load_lmo
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--data", type=Path, default=LMO, help="the LM-O folder (../shared/data/lmo)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=20, help="size of the frame pool")
     ap.add_argument("--prompts", type=int, default=3, help="prompt frames per object")
@@ -51,20 +45,28 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
 
-    from popesfm.models.describe import (ColorTextureDescriptor, DescriptorParams, DiskPoolDescriptor,
-                                         SamPoolDescriptor, crop_box, enlarge_box)
+    from popesfm.models.describe import (
+        ColorTextureDescriptor,
+        DescriptorParams,
+        DiskPoolDescriptor,
+        SamPoolDescriptor,
+        crop_box,
+        enlarge_box,
+    )
     from popesfm.models.segment import SegmenterParams, build_segmenter
 
-    scene = load_lmo_scene(args.data)
+    data = load_lmo(args.data)
     rng = np.random.default_rng(args.seed)
-    pool = sorted(int(i) for i in rng.choice(sorted(scene), size=min(args.frames, len(scene)), replace=False))
+    pool = sorted(
+        int(i) for i in rng.choice(sorted(data.instances), size=min(args.frames, len(data.instances)), replace=False)
+    )
 
     # pairs: per object, prompt frames x target frames, disjoint, from the pool
     pairs = []  # (obj, frame a, frame b)
-    for obj in OBJ_NAMES:
-        ok = [f for f in pool if any(g["obj_id"] == obj and g["visib_fract"] >= 0.7 for g in scene[f]["instances"])]
+    for obj in OBJECTS:
+        ok = [f for f in pool if any(g.obj_id == obj and g.visib_fract >= 0.7 for g in data.instances[f].values())]
         ok = list(rng.permutation(ok))
-        pa, pb = ok[:args.prompts], ok[args.prompts:args.prompts + args.targets]
+        pa, pb = ok[: args.prompts], ok[args.prompts : args.prompts + args.targets]
         pairs += [(obj, int(a), int(b)) for a in pa for b in pb]
     prompt_keys = sorted({(a, obj) for obj, a, _ in pairs})
     target_frames = sorted({b for _, _, b in pairs})
@@ -72,9 +74,17 @@ def main(argv=None) -> int:
     print(f"{len(pairs)} pairs, {len(prompt_keys)} prompts, {len(target_frames)} target frames", flush=True)
 
     # distractor proposals: the settings of the measured run (docs/benchmarks.md), not the current defaults
-    seg = build_segmenter("mobilesam", params=SegmenterParams(input_long_side=640, points_per_side=args.grid,
-                                                              pred_iou_thresh=0.8, stability_score_thresh=0.85,
-                                                              max_proposals=60, embedding_cache=2))
+    seg = build_segmenter(
+        "mobilesam",
+        params=SegmenterParams(
+            input_long_side=640,
+            points_per_side=args.grid,
+            pred_iou_thresh=0.8,
+            stability_score_thresh=0.85,
+            max_proposals=60,
+            embedding_cache=2,
+        ),
+    )
     dparams = DescriptorParams()
     color = ColorTextureDescriptor(dparams)
     colour_only = ColorTextureDescriptor(DescriptorParams(texture_weight=0.0), name="hsv")
@@ -91,24 +101,27 @@ def main(argv=None) -> int:
     prompt = {}  # (frame, obj) -> {variant: (D,)}
     t_start = time.perf_counter()
     for f in frames:
-        img = load_rgb(args.data, f)
-        insts = scene[f]["instances"]
+        img = data.rgb(f)
+        insts = list(data.instances[f].values())
         t0 = time.perf_counter()
         seg.set_image(img)
         times["mobilesam encode (shared with proposals)"].append(time.perf_counter() - t0)
-        gt_boxes = np.array([g["bbox_visib"] for g in insts])
+        gt_boxes = np.array([g.box_visib for g in insts])
         gt_masks = [seg.segment(img, box=b, multimask=False).mask for b in gt_boxes]
         if f in target_frames:
             props = seg.propose(img)
             bg = []
             for p in props:
-                if box_iou(p.box[None], gt_boxes).max() < 0.3 and 300 <= p.area <= 0.2 * img.shape[0] * img.shape[1]:
+                if (
+                    box_iou_matrix(p.box[None], gt_boxes).max() < 0.3
+                    and 300 <= p.area <= 0.2 * img.shape[0] * img.shape[1]
+                ):
                     bg.append(p)
                 if len(bg) >= args.distractors:
                     break
             boxes = list(gt_boxes) + [p.box for p in bg]
             masks = gt_masks + [p.mask for p in bg]
-            ids = [g["obj_id"] for g in insts] + [0] * len(bg)
+            ids = [g.obj_id for g in insts] + [0] * len(bg)
             d = {}
             for name, desc in region_descs.items():
                 t0 = time.perf_counter()
@@ -123,7 +136,7 @@ def main(argv=None) -> int:
             d["sam-pool/box"] = s0.embed_regions(img, [None] * len(boxes), boxes)
             cand[f] = {"ids": ids, "d": d, "n_bg": len(bg)}
         for obj in {o for (a, o) in prompt_keys if a == f}:
-            j = [g["obj_id"] for g in insts].index(obj)
+            j = [g.obj_id for g in insts].index(obj)
             crop, cmask = crop_box(img, enlarge_box(gt_boxes[j], 0.3), gt_masks[j])
             pd = {}
             for name, desc in region_descs.items():
@@ -155,10 +168,10 @@ def main(argv=None) -> int:
             if mode == "masked" or name in box_variants:
                 variants[f"{name} ({mode})"] = single(name, mode)
         for s in scales:
-            variants[f"sam-pool, prompt crop pasted at {s} px ({mode})"] = [(f"sam-pool@{s}/{mode}",
-                                                                             f"sam-pool/{mode}")]
-        variants[f"sam-pool, prompt pooled from its full frame ({mode})"] = [(f"sam-frame/{mode}",
-                                                                               f"sam-pool/{mode}")]
+            variants[f"sam-pool, prompt crop pasted at {s} px ({mode})"] = [
+                (f"sam-pool@{s}/{mode}", f"sam-pool/{mode}")
+            ]
+        variants[f"sam-pool, prompt pooled from its full frame ({mode})"] = [(f"sam-frame/{mode}", f"sam-pool/{mode}")]
     s_best = scales[0]
     for mode in ("masked",):
         c = ("color/" + mode, "color/" + mode)
@@ -192,19 +205,29 @@ def main(argv=None) -> int:
 
     n_cand = np.mean([len(cand[b]["ids"]) for _, _, b in pairs])
     n_bg = np.mean([cand[b]["n_bg"] for _, _, b in pairs])
-    lines = [f"LM-O scene 000002, {len(pairs)} pairs (8 objects x {args.prompts} prompts x {args.targets} targets, "
-             f"pool of {len(pool)} frames, seed {args.seed}); {n_cand:.1f} candidates per target frame on average "
-             f"({n_bg:.1f} background proposals).", "",
-             "| descriptor | top-1 | top-3 | " + " | ".join(f"{OBJ_NAMES[o]} top-1" for o in OBJ_NAMES) + " |",
-             "|---|---|---|" + "---|" * len(OBJ_NAMES)]
+    lines = [
+        f"LM-O scene 000002, {len(pairs)} pairs (8 objects x {args.prompts} prompts x {args.targets} targets, "
+        f"pool of {len(pool)} frames, seed {args.seed}); {n_cand:.1f} candidates per target frame on average "
+        f"({n_bg:.1f} background proposals).",
+        "",
+        "| descriptor | top-1 | top-3 | " + " | ".join(f"{OBJECTS[o]} top-1" for o in OBJECTS) + " |",
+        "|---|---|---|" + "---|" * len(OBJECTS),
+    ]
     ch = next(iter(results.values()))["all"]
-    lines.append(f"| chance | {ch[3] / ch[0]:.3f} | {ch[4] / ch[0]:.3f} | "
-                 + " | ".join(f"{next(iter(results.values()))[o][3] / max(next(iter(results.values()))[o][0], 1):.2f}"
-                              for o in OBJ_NAMES) + " |")
+    lines.append(
+        f"| chance | {ch[3] / ch[0]:.3f} | {ch[4] / ch[0]:.3f} | "
+        + " | ".join(
+            f"{next(iter(results.values()))[o][3] / max(next(iter(results.values()))[o][0], 1):.2f}" for o in OBJECTS
+        )
+        + " |"
+    )
     for label, per in sorted(results.items(), key=lambda kv: -kv[1]["all"][1]):
         a = per["all"]
-        lines.append(f"| {label} | {a[1] / a[0]:.3f} | {a[2] / a[0]:.3f} | "
-                     + " | ".join(f"{per[o][1] / max(per[o][0], 1):.2f}" for o in OBJ_NAMES) + " |")
+        lines.append(
+            f"| {label} | {a[1] / a[0]:.3f} | {a[2] / a[0]:.3f} | "
+            + " | ".join(f"{per[o][1] / max(per[o][0], 1):.2f}" for o in OBJECTS)
+            + " |"
+        )
     lines += ["", "| seconds per embedding (median, wall, shared CPU) | s |", "|---|---|"]
     for k, v in times.items():
         lines.append(f"| {k} | {np.median(v):.4f} |")

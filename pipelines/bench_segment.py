@@ -9,64 +9,19 @@ Also times ``set_image`` (the encoder) and one point / box prompt decode.
 
 Usage (writes the markdown table to --out and prints it)::
 
-    .venv/bin/python pipelines/bench_segment.py --frames 8 --out /tmp/bench_segment.md
-    .venv/bin/python pipelines/bench_segment.py --settings "1024:16,640:12:skip" --frames 4
+    python -m pipelines.bench_segment --frames 8 --out /tmp/bench_segment.md
+    python -m pipelines.bench_segment --settings "1024:16,640:12:skip" --frames 4
 """
+
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-DEFAULT_DATA = ROOT.parent / "shared" / "data" / "lmo"
-SCENE = "test/000002"
-
-
-def load_lmo_scene(data: Path) -> dict:
-    """LM-O scene 000002 annotations: {im_id: [{obj_id, bbox_visib (x0, y0, x1, y1), visib_fract, R, t}]}"""
-    sdir = Path(data) / SCENE
-    gt = json.loads((sdir / "scene_gt.json").read_text())
-    info = json.loads((sdir / "scene_gt_info.json").read_text())
-    cam = json.loads((sdir / "scene_camera.json").read_text())
-    out = {}
-    for k in sorted(gt, key=int):
-        insts = []
-        for g, i in zip(gt[k], info[k]):
-            x, y, w, h = i["bbox_visib"]
-            insts.append({"obj_id": int(g["obj_id"]), "bbox_visib": np.array([x, y, x + w, y + h], float),
-                          "visib_fract": float(i["visib_fract"]),
-                          "R": np.array(g["cam_R_m2c"], float).reshape(3, 3),
-                          "t": np.array(g["cam_t_m2c"], float)})
-        out[int(k)] = {"instances": insts, "K": np.array(cam[k]["cam_K"], float).reshape(3, 3)}
-    return out
-
-
-def load_rgb(data: Path, im_id: int) -> np.ndarray:
-    img = cv2.imread(str(Path(data) / SCENE / "rgb" / f"{im_id:06d}.jpg"), cv2.IMREAD_COLOR)
-    if img is None:
-        raise FileNotFoundError(f"frame {im_id} not found under {data}")
-    return np.ascontiguousarray(img[:, :, ::-1])
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU matrix between boxes a (N, 4) and b (M, 4) (x0, y0, x1, y1)."""
-    a = np.asarray(a, float).reshape(-1, 4)
-    b = np.asarray(b, float).reshape(-1, 4)
-    x0 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y0 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x1 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y1 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
-    area = lambda z: (z[:, 2] - z[:, 0]) * (z[:, 3] - z[:, 1])  # noqa: E731
-    return inter / np.maximum(area(a)[:, None] + area(b)[None, :] - inter, 1e-9)
+from .datasets import LMO, box_iou_matrix, load_lmo
 
 
 def grid_boxes(h: int, w: int, n: int) -> np.ndarray:
@@ -84,19 +39,28 @@ def grid_boxes(h: int, w: int, n: int) -> np.ndarray:
     return np.array(out[:n] if len(out) >= n else out, float).reshape(-1, 4)
 
 
-_KEYS = {"iou": ("pred_iou_thresh", float), "stab": ("stability_score_thresh", float),
-         "max": ("max_proposals", int), "bs": ("points_per_batch", int), "canvas": ("encoder_canvas", int),
-         "stem": ("stem_margin", int)}
+_KEYS = {
+    "iou": ("pred_iou_thresh", float),
+    "stab": ("stability_score_thresh", float),
+    "max": ("max_proposals", int),
+    "bs": ("points_per_batch", int),
+    "canvas": ("encoder_canvas", int),
+    "stem": ("stem_margin", int),
+}
 
 
 def parse_settings(text: str) -> list[dict]:
-    """Items "L:n[:skip][:single][:iou=X][:stab=X][:max=N][:canvas=N][:stem=N]" separated by commas, e.g. "1024:16,640:12:skip";
-    unspecified keys take the SegmenterParams defaults."""
+    """Items "L:n[:skip][:single][:iou=X][:stab=X][:max=N][:canvas=N][:stem=N]" separated by commas,
+    e.g. "1024:16,640:12:skip"; unspecified keys take the SegmenterParams defaults."""
     out = []
     for item in text.split(","):
         parts = item.strip().split(":")
-        s = {"input_long_side": int(parts[0]), "points_per_side": int(parts[1]),
-             "skip_covered": "skip" in parts[2:], "multimask": "single" not in parts[2:]}
+        s = {
+            "input_long_side": int(parts[0]),
+            "points_per_side": int(parts[1]),
+            "skip_covered": "skip" in parts[2:],
+            "multimask": "single" not in parts[2:],
+        }
         for extra in parts[2:]:
             if "=" in extra:
                 k, v = extra.split("=", 1)
@@ -108,7 +72,7 @@ def parse_settings(text: str) -> list[dict]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    ap.add_argument("--data", type=Path, default=LMO, help="the LM-O folder (../shared/data/lmo)")
     ap.add_argument("--frames", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--min-visib", type=float, default=0.3)
@@ -122,15 +86,21 @@ def main(argv=None) -> int:
 
     from popesfm.models.segment import SegmenterParams, build_segmenter
 
-    scene = load_lmo_scene(args.data)
+    data = load_lmo(args.data)
     rng = np.random.default_rng(args.seed)
-    ids = sorted(int(i) for i in rng.choice(sorted(scene), size=min(args.frames, len(scene)), replace=False))
-    images = {i: load_rgb(args.data, i) for i in ids}
-    gts = {i: np.array([g["bbox_visib"] for g in scene[i]["instances"] if g["visib_fract"] >= args.min_visib])
-           for i in ids}
+    ids = sorted(
+        int(i) for i in rng.choice(sorted(data.instances), size=min(args.frames, len(data.instances)), replace=False)
+    )
+    images = {i: data.rgb(i) for i in ids}
+    gts = {
+        i: np.array([g.box_visib for g in data.instances[i].values() if g.visib_fract >= args.min_visib]) for i in ids
+    }
     n_gt = sum(len(v) for v in gts.values())
-    print(f"frames {ids}; {n_gt} visible instances (visib_fract >= {args.min_visib}); "
-          f"torch threads {torch.get_num_threads()}", flush=True)
+    print(
+        f"frames {ids}; {n_gt} visible instances (visib_fract >= {args.min_visib}); "
+        f"torch threads {torch.get_num_threads()}",
+        flush=True,
+    )
 
     rows = []
     for s in parse_settings(args.settings):
@@ -156,12 +126,14 @@ def main(argv=None) -> int:
             boxes = np.array([p.box for p in props]).reshape(-1, 4)
             if len(gts[i]):
                 if len(boxes):
-                    found += int((box_iou(gts[i], boxes).max(1) > 0.5).sum())
-                    found_top += int((box_iou(gts[i], boxes[:args.top]).max(1) > 0.5).sum())
+                    found += int((box_iou_matrix(gts[i], boxes).max(1) > 0.5).sum())
+                    found_top += int((box_iou_matrix(gts[i], boxes[: args.top]).max(1) > 0.5).sum())
                 base = grid_boxes(*img.shape[:2], max(1, len(props)))
-                base_found += int((box_iou(gts[i], base).max(1) > 0.5).sum())
-            print(f"  {s} frame {i}: {len(props)} proposals, encode {t_enc[-1]:.2f}s, "
-                  f"propose {t_dec[-1]:.2f}s", flush=True)
+                base_found += int((box_iou_matrix(gts[i], base).max(1) > 0.5).sum())
+            print(
+                f"  {s} frame {i}: {len(props)} proposals, encode {t_enc[-1]:.2f}s, propose {t_dec[-1]:.2f}s",
+                flush=True,
+            )
         # single prompt decodes on the last frame (embedding cached)
         g = gts[ids[-1]][0] if len(gts[ids[-1]]) else np.array([100, 100, 200, 200.0])
         t0, c0 = time.perf_counter(), time.process_time()
@@ -172,23 +144,40 @@ def main(argv=None) -> int:
         for _ in range(3):
             seg.segment(images[ids[-1]], box=g, multimask=False)
         t_box, c_box = (time.perf_counter() - t0) / 3, (time.process_time() - c0) / 3
-        rows.append({"setting": s, "recall": found / max(n_gt, 1), "baseline": base_found / max(n_gt, 1),
-                     "recall_top": found_top / max(n_gt, 1), "point_cpu": c_pt, "box_cpu": c_box,
-                     "proposals": float(np.mean(n_props)), "prompts": float(np.mean(n_prompts)),
-                     "encode": float(np.median(t_enc)), "propose": float(np.median(t_dec)),
-                     "encode_cpu": float(np.median(c_enc)), "propose_cpu": float(np.median(c_dec)),
-                     "point": t_pt, "box": t_box})
+        rows.append(
+            {
+                "setting": s,
+                "recall": found / max(n_gt, 1),
+                "baseline": base_found / max(n_gt, 1),
+                "recall_top": found_top / max(n_gt, 1),
+                "point_cpu": c_pt,
+                "box_cpu": c_box,
+                "proposals": float(np.mean(n_props)),
+                "prompts": float(np.mean(n_prompts)),
+                "encode": float(np.median(t_enc)),
+                "propose": float(np.median(t_dec)),
+                "encode_cpu": float(np.median(c_enc)),
+                "propose_cpu": float(np.median(c_dec)),
+                "point": t_pt,
+                "box": t_box,
+            }
+        )
         print(rows[-1], flush=True)
 
-    lines = [f"MobileSAM proposals ({args.segmenter}) on {len(ids)} LM-O frames ({ids}), {n_gt} instances with "
-             f"visib_fract >= {args.min_visib}; found = a proposal box with IoU > 0.5 against bbox_visib.", "",
-             "Times are medians per frame: wall seconds (inflated when the CPU is shared) and process CPU "
-             "seconds (all threads; / number of threads ~ wall time on an idle machine).", "",
-             f"| input long side | grid | options | prompts decoded | proposals | recall | recall of the best "
-             f"{args.top} | grid-box baseline | encode wall / cpu s | propose wall / cpu s | total cpu s/frame "
-             "| point prompt wall / cpu s | box prompt wall / cpu s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"MobileSAM proposals ({args.segmenter}) on {len(ids)} LM-O frames ({ids}), {n_gt} instances with "
+        f"visib_fract >= {args.min_visib}; found = a proposal box with IoU > 0.5 against bbox_visib.",
+        "",
+        "Times are medians per frame: wall seconds (inflated when the CPU is shared) and process CPU "
+        "seconds (all threads; / number of threads ~ wall time on an idle machine).",
+        "",
+        f"| input long side | grid | options | prompts decoded | proposals | recall | recall of the best "
+        f"{args.top} | grid-box baseline | encode wall / cpu s | propose wall / cpu s | total cpu s/frame "
+        "| point prompt wall / cpu s | box prompt wall / cpu s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     from popesfm.models.segment import SegmenterParams as _P
+
     dflt = _P()
     for r in rows:
         s = r["setting"]
@@ -196,13 +185,15 @@ def main(argv=None) -> int:
         for key, (name, _) in _KEYS.items():
             if name in s and s[name] != getattr(dflt, name):
                 opts.append(f"{key}={s[name]}")
-        lines.append(f"| {s['input_long_side']} | {s['points_per_side']}x{s['points_per_side']} "
-                     f"| {', '.join(opts) or '-'} "
-                     f"| {r['prompts']:.0f} | {r['proposals']:.1f} | {r['recall']:.2f} | {r['recall_top']:.2f} "
-                     f"| {r['baseline']:.2f} "
-                     f"| {r['encode']:.2f} / {r['encode_cpu']:.2f} | {r['propose']:.2f} / {r['propose_cpu']:.2f} "
-                     f"| {r['encode_cpu'] + r['propose_cpu']:.2f} | {r['point']:.3f} / {r['point_cpu']:.3f} "
-                     f"| {r['box']:.3f} / {r['box_cpu']:.3f} |")
+        lines.append(
+            f"| {s['input_long_side']} | {s['points_per_side']}x{s['points_per_side']} "
+            f"| {', '.join(opts) or '-'} "
+            f"| {r['prompts']:.0f} | {r['proposals']:.1f} | {r['recall']:.2f} | {r['recall_top']:.2f} "
+            f"| {r['baseline']:.2f} "
+            f"| {r['encode']:.2f} / {r['encode_cpu']:.2f} | {r['propose']:.2f} / {r['propose_cpu']:.2f} "
+            f"| {r['encode_cpu'] + r['propose_cpu']:.2f} | {r['point']:.3f} / {r['point_cpu']:.3f} "
+            f"| {r['box']:.3f} / {r['box_cpu']:.3f} |"
+        )
     table = "\n".join(lines)
     print(table)
     if args.out:

@@ -4,7 +4,7 @@ Per view of each set the detector runs once with the paper's re-rank (``select="
 the global retrieval matched against the prompt, best criterion wins, the winner's mask grown by SAM), and
 the same proposals are scored by the other rules, so every rule sees identical proposals:
 
-* ``rerank``: the paper's re-rank (the reconstruction's default before 2026-12-17);
+* ``rerank``: the paper's re-rank (the pose task's choice);
 * ``global``: the top 1 of the global retrieval (the paper's global-only ablation);
 * ``subject``: the reconstruction's detector (``select="subject"``, run a second time on the view: the
   proposals are recomputed, the table says in how many views they differ): among the top 3 of the
@@ -19,25 +19,22 @@ the same proposals are scored by the other rules, so every rule sees identical p
 A view counts as right when the chosen mask's IoU with the GT object mask exceeds 0.5.  Sets: synthetic
 scenes (``popesfm.synthetic``, seeds ``--seeds``, ``--views`` views around the object), DTU scan24 /
 scan37 and lego (``../shared/data``; skipped when absent), each with the prompt and GT masks of
-``pipelines/datasets.py``.  Also the seconds per view of the re-rank (matching + mask growth), the time the
+``pipelines.datasets``.  Also the seconds per view of the re-rank (matching + mask growth), the time the
 subject rule saves.
 
-    python pipelines/bench_selection.py --seeds 0,1,2,3,4,5 --sets dtu24,dtu37,lego --out /tmp/sel.md
+    python -m pipelines.bench_selection --seeds 0,1,2,3,4,5 --sets dtu24,dtu37,lego --out /tmp/sel.md
 """
+
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from datasets import SHARED, prepare_dtu, prepare_lego, prepare_synthetic  # noqa: E402
+from .datasets import SHARED, prepare_set, prepare_synthetic
 
 RULES = ("rerank", "global", "subject", "subject without union", "largest", "central", "best proposal")
 
@@ -46,8 +43,16 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum()) / max(float((a | b).sum()), 1.0)
 
 
-def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarray | None,
-                 prompt_K: np.ndarray | None, models, top_k: int = 3) -> dict:
+def evaluate_set(
+    name: str,
+    images: Path,
+    masks: Path,
+    prompt: Path,
+    K: np.ndarray | None,
+    prompt_K: np.ndarray | None,
+    models,
+    top_k: int = 3,
+) -> dict:
     """Per view: the GT-mask IoU of each rule's choice (see the module docstring)."""
     from popesfm.detect import DetectConfig, Detector, centre_distance, choose_subject
     from popesfm.io import load_image, load_mask
@@ -76,24 +81,34 @@ def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarr
         glob = np.array([r["global"] for r in d.proposals])
         top = [int(i) for i in np.argsort(-glob)[:top_k]]
         ds = subject.detect(p_img, p_mask, img, K_prompt=prompt_K, K_target=K, prompt=pc, matches=False)
-        same = len(subject.last) == len(props) and all(np.array_equal(a.mask, b.mask)
-                                                         for a, b in zip(subject.last, props))
+        same = len(subject.last) == len(props) and all(
+            np.array_equal(a.mask, b.mask) for a, b in zip(subject.last, props)
+        )
         pick = {
             "global": top[0],
             "subject without union": top[choose_subject([props[i].mask for i in top])[0]],
             "largest": max(top, key=lambda i: float(props[i].mask.sum())),
             "central": min(top, key=lambda i: centre_distance(props[i].mask)),
         }
-        row = {"name": f.name, "rerank": _iou(d.mask, gt) if d.mask is not None else 0.0,
-               "rerank_criterion": float(d.score), "subject": _iou(ds.mask, gt) if ds.mask is not None else 0.0,
-               "union_chosen": bool(ds.ok and "union_of" in ds.proposals[ds.chosen]), "same_proposals": same}
+        row = {
+            "name": f.name,
+            "rerank": _iou(d.mask, gt) if d.mask is not None else 0.0,
+            "rerank_criterion": float(d.score),
+            "subject": _iou(ds.mask, gt) if ds.mask is not None else 0.0,
+            "union_chosen": bool(ds.ok and "union_of" in ds.proposals[ds.chosen]),
+            "same_proposals": same,
+        }
         row.update({r: _iou(props[i].mask, gt) for r, i in pick.items()})
         row["best proposal"] = max(_iou(p.mask, gt) for p in props)
         views.append(row)
         print(f"  {name} {f.name}: " + " ".join(f"{r} {row[r]:.2f}" for r in RULES), flush=True)
-    return {"set": name, "views": views, "rerank_seconds_per_view": rerank_s / max(len(views), 1),
-            "union_chosen": sum(v.get("union_chosen", False) for v in views),
-            "different_proposals": sum(not v.get("same_proposals", True) for v in views)}
+    return {
+        "set": name,
+        "views": views,
+        "rerank_seconds_per_view": rerank_s / max(len(views), 1),
+        "union_chosen": sum(v.get("union_chosen", False) for v in views),
+        "different_proposals": sum(not v.get("same_proposals", True) for v in views),
+    }
 
 
 def main(argv=None) -> int:
@@ -120,12 +135,16 @@ def main(argv=None) -> int:
         if not SHARED.is_dir():
             print(f"skipping {name}: {SHARED} is absent")
             continue
-        s = (prepare_dtu(work / name, scan=int(name[3:])) if name.startswith("dtu")
-             else prepare_lego(work / name, layout="ring" if name == "lego-ring" else "hemisphere"))
+        s = prepare_set(name, work / name)
         results.append(evaluate_set(name, s.images, s.masks, s.prompt, s.K, s.prompt_K, models))
 
-    head = ("| set | views | " + " | ".join(f"{r} IoU > 0.5" for r in RULES) + " | re-rank s / view |\n|---|---|"
-            + "---|" * len(RULES) + "---|")
+    head = (
+        "| set | views | "
+        + " | ".join(f"{r} IoU > 0.5" for r in RULES)
+        + " | re-rank s / view |\n|---|---|"
+        + "---|" * len(RULES)
+        + "---|"
+    )
     lines = [head]
     tot = {r: 0 for r in RULES}
     n_all = 0
@@ -140,9 +159,11 @@ def main(argv=None) -> int:
         lines.append(f"| {res['set']} | {len(v)} | " + " | ".join(cells) + f" | {res['rerank_seconds_per_view']:.2f} |")
     lines.append(f"| **all** | {n_all} | " + " | ".join(f"**{tot[r]}/{n_all}**" for r in RULES) + " | |")
     diff = sum(r["different_proposals"] for r in results)
-    table = "\n".join(lines) + (f"\n\n(cells: views right, mean IoU in brackets; the union candidate chosen in "
-                               f"{sum(r['union_chosen'] for r in results)} views; the subject detector's own run "
-                               f"proposed differently from the re-rank's in {diff} views; {time.time() - t0:.0f} s)\n")
+    table = "\n".join(lines) + (
+        f"\n\n(cells: views right, mean IoU in brackets; the union candidate chosen in "
+        f"{sum(r['union_chosen'] for r in results)} views; the subject detector's own run "
+        f"proposed differently from the re-rank's in {diff} views; {time.time() - t0:.0f} s)\n"
+    )
     print(table)
     if args.out:
         Path(args.out).write_text(table)

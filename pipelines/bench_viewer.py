@@ -11,9 +11,10 @@ run from scratch into a fresh folder, ``--repeats`` times, alternating).
 
 Usage (prints the markdown table and writes it to --out)::
 
-    .venv/bin/python pipelines/bench_viewer.py --out /tmp/bench_viewer.md
-    .venv/bin/python pipelines/bench_viewer.py --scene /tmp/scene8 --views 8 --repeats 2 --out /tmp/bench_viewer.md
+    python -m pipelines.bench_viewer --out /tmp/bench_viewer.md
+    python -m pipelines.bench_viewer --scene /tmp/scene8 --views 8 --repeats 2 --out /tmp/bench_viewer.md
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,9 +26,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def build_model(n_views: int, n_points: int, seed: int = 0):
@@ -48,8 +46,8 @@ def build_model(n_views: int, n_points: int, seed: int = 0):
         R = np.stack([x, np.cross(z, x), z])
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rotation.from_matrix(R).as_quat()), -R @ C)
         rec.add_image_with_trivial_frame(
-            pycolmap.Image(name=f"{i:03d}.png", keypoints=np.zeros((n_points, 2)), camera_id=1, image_id=i + 1),
-            pose)
+            pycolmap.Image(name=f"{i:03d}.png", keypoints=np.zeros((n_points, 2)), camera_id=1, image_id=i + 1), pose
+        )
     col = rng.integers(0, 255, (n_points, 3), dtype=np.uint8)
     for j in range(n_points):
         track = pycolmap.Track()
@@ -89,9 +87,14 @@ def _busy(ms: float) -> None:
 
 def simulate(observer, rec, steps: int, work_ms: float, n_views: int) -> dict:
     """A mapper loop: ``steps`` x (work, on_stage, on_update); returns wall and in-call times (s)."""
-    report = {"version": 1, "images_dir": "/nonexistent", "prompt": {"name": "000.png", "path": "/nonexistent"},
-              "views": [{"name": f"{i:03d}.png", "status": "registered", "reason": ""} for i in range(n_views)],
-              "totals": {"registered": n_views, "views": n_views}, "finished": False}
+    report = {
+        "version": 1,
+        "images_dir": "/nonexistent",
+        "prompt": {"name": "000.png", "path": "/nonexistent"},
+        "views": [{"name": f"{i:03d}.png", "status": "registered", "reason": ""} for i in range(n_views)],
+        "totals": {"registered": n_views, "views": n_views},
+        "finished": False,
+    }
     image = np.zeros((480, 640, 3), np.uint8)
     mask = np.zeros((480, 640), bool)
     observer.on_start([f"{i:03d}.png" for i in range(n_views)], "000.png")
@@ -118,8 +121,10 @@ def part1(args) -> list[str]:
 
     def row(name, res, extra=""):
         c = np.array(res["calls"]) * 1e3
-        rows.append(f"| {name} | {np.median(c):.3f} | {c.mean():.2f} | {c.max():.1f} | {res['finish'] * 1e3:.1f} | "
-                    f"{res['wall']:.2f} | {extra} |")
+        rows.append(
+            f"| {name} | {np.median(c):.3f} | {c.mean():.2f} | {c.max():.1f} | {res['finish'] * 1e3:.1f} | "
+            f"{res['wall']:.2f} | {extra} |"
+        )
 
     base = simulate(ReconstructionObserver(), rec, args.steps, args.work_ms, args.views)
     row("no-op observer (baseline)", base, "")
@@ -131,12 +136,15 @@ def part1(args) -> list[str]:
             res = simulate(v, rec, args.steps, args.work_ms, args.views)
             v.wait_until_idle(60)
             caps = np.array(v.stats.capture_s) * 1e3
-            note = (f"{100 * (res['wall'] / base['wall'] - 1):+.1f} %; {v.stats.captures} model copies, "
-                    f"{np.median(caps):.1f} ms each (median)")
+            note = (
+                f"{100 * (res['wall'] / base['wall'] - 1):+.1f} %; {v.stats.captures} model copies, "
+                f"{np.median(caps):.1f} ms each (median)"
+            )
             row(label, res, note)
     # the single-capture cost in isolation (fast path / attribute path), mapper thread only
-    from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
     import pycolmap
+
+    from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
 
     t_fast, t_copy, t_walk = [], [], []
     for _ in range(5):
@@ -187,9 +195,16 @@ def part2(args) -> list[str]:
                 live = LiveViewer(port=0, verbose=False) if label == "with --viewer" else None
                 t = time.perf_counter()
                 # GT masks replace the detector so that the runs measure the mapper + viewer, not MobileSAM
-                res = reconstruct(scene / "images", scene / "prompt.png", Path(tmp) / "out", ReconstructConfig(),
-                                  intrinsics=fmt(K), prompt_intrinsics=fmt(pK), masks=scene / "gt_masks",
-                                  observer=CompositeObserver(live))
+                res = reconstruct(
+                    scene / "images",
+                    scene / "prompt.png",
+                    Path(tmp) / "out",
+                    ReconstructConfig(),
+                    intrinsics=fmt(K),
+                    prompt_intrinsics=fmt(pK),
+                    masks=scene / "gt_masks",
+                    observer=CompositeObserver(live),
+                )
                 walls[label].append(time.perf_counter() - t)
                 regs[label] = res.num_registered
                 if live is not None:
@@ -216,7 +231,7 @@ def part2(args) -> list[str]:
     ]
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=50_000)
     ap.add_argument("--views", type=int, default=8)
@@ -227,9 +242,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-part1", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
-    args = ap.parse_args()
-    lines = [f"Machine: {platform.machine()}, {platform.processor() or platform.system()}; "
-             f"command: `python pipelines/bench_viewer.py {' '.join(sys.argv[1:])}`", ""]
+    args = ap.parse_args(argv)
+    lines = [
+        f"Machine: {platform.machine()}, {platform.processor() or platform.system()}; "
+        f"command: `python -m pipelines.bench_viewer {' '.join(sys.argv[1:])}`",
+        "",
+    ]
     if not args.skip_part1:
         lines += part1(args)
     if args.scene:
@@ -241,4 +259,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -22,8 +22,9 @@ seconds per pair and per stage.  For the wide protocol also the pairs under 90 d
 
 Example (default: 1 pair per bin per object = 48 paper + 44 wide pairs)::
 
-    .venv/bin/python pipelines/lmo.py --out out/lmo.md --json out/lmo.json
+    python -m pipelines.lmo --out out/lmo.md --json out/lmo.json
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,14 +38,19 @@ from typing import Any
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent))
+from .datasets import (
+    OBJECTS,
+    ROOT,
+    SHARED,
+    LmoData,
+    LmoPair,
+    box_iou,
+    load_lmo,
+    make_pairs,
+    prompt_crop,
+    symmetric_rotation_error,
+)
 
-from lmo_pairs import (OBJECTS, LmoData, LmoPair, box_iou, load_lmo, make_pairs,  # noqa: E402
-                       prompt_crop, symmetric_rotation_error)
-
-SHARED = HERE.parent.parent / "shared" / "data"
 METHODS = ("full", "global-only", "whole-image", "identity")
 PAPER_ROWS = [  # POPE paper, LINEMOD (all objects; LM-O is its harder, occluded subset)
     ("POPE (paper, LINEMOD)", 15.731, 0.770, 0.483),
@@ -91,18 +97,28 @@ def _row(method: str, pair: LmoPair, data: LmoData, res, seconds: dict[str, floa
     err_any = symmetric_rotation_error(data, pair, R) if R is not None else 90.0
     box = None if res is None or res.box is None else [float(v) for v in res.box]
     return {
-        "method": method, "id": pair.id, "obj": pair.obj_id, "bin": pair.bin, "angle_gt": pair.angle_gt,
-        "status": "ok" if ok else "failed", "reason": "" if res is None else res.reason,
-        "err": err, "err_unfiltered": err_any, "R": None if R is None else R.tolist(), "box": box,
+        "method": method,
+        "id": pair.id,
+        "obj": pair.obj_id,
+        "bin": pair.bin,
+        "angle_gt": pair.angle_gt,
+        "status": "ok" if ok else "failed",
+        "reason": "" if res is None else res.reason,
+        "err": err,
+        "err_unfiltered": err_any,
+        "R": None if R is None else R.tolist(),
+        "box": box,
         "iou": None if box is None else box_iou(np.asarray(box), pair.box_b),
         "num_matches": 0 if res is None else int(res.num_matches),
-        "num_inliers": 0 if res is None else int(res.num_inliers), "model": "" if res is None else res.model,
+        "num_inliers": 0 if res is None else int(res.num_inliers),
+        "model": "" if res is None else res.model,
         "seconds": {k: round(float(v), 4) for k, v in seconds.items()},
     }
 
 
-def run_pairs(pairs: list[LmoPair], data: LmoData, methods: list[str], cfg, cache: Cache, oracle: bool,
-              log=print) -> list[dict]:
+def run_pairs(
+    pairs: list[LmoPair], data: LmoData, methods: list[str], cfg, cache: Cache, oracle: bool, log=print
+) -> list[dict]:
     """Run every method on every pair (cached); returns the rows."""
     from popesfm.detect import Detector
     from popesfm.io import load_image
@@ -129,6 +145,7 @@ def run_pairs(pairs: list[LmoPair], data: LmoData, methods: list[str], cfg, cach
             target = load_image(data.image_path(pair.frame_b))
             Kp, Kt = crop.K, data.K[pair.frame_b]
         if "identity" in todo:
+
             class _Id:
                 R = np.eye(3)
                 ok = True
@@ -136,6 +153,7 @@ def run_pairs(pairs: list[LmoPair], data: LmoData, methods: list[str], cfg, cach
                 box = None
                 num_matches = num_inliers = 0
                 model = "identity"
+
             cache.put({"key": f"identity:id:{pair.id}", **_row("identity", pair, data, _Id(), {"total": 0.0})})
         if "full" in todo or "global-only" in todo:
             import copy
@@ -177,12 +195,17 @@ def run_pairs(pairs: list[LmoPair], data: LmoData, methods: list[str], cfg, cach
             res, secs = _oracle(models, cfg, crop, target, Kp, Kt, pair)
             cache.put({"key": f"oracle-crop:{key_oracle}:{pair.id}", **_row("oracle-crop", pair, data, res, secs)})
         for m in list(methods) + (["oracle-crop"] if oracle else []):
-            k = {"full": key_full, "global-only": key_full, "whole-image": key_whole, "identity": "id",
-                 "oracle-crop": key_oracle}[m]
+            k = {
+                "full": key_full,
+                "global-only": key_full,
+                "whole-image": key_whole,
+                "identity": "id",
+                "oracle-crop": key_oracle,
+            }[m]
             rows.append(cache.get(f"{m}:{k}:{pair.id}"))
         if todo:
             el = time.perf_counter() - t_start
-            last = {r["method"]: round(r["err"], 1) for r in rows[-len(methods) - int(oracle):]}
+            last = {r["method"]: round(r["err"], 1) for r in rows[-len(methods) - int(oracle) :]}
             log(f"[{n + 1}/{len(pairs)}] {pair.id} gt {pair.angle_gt:.1f} err {last} ({el:.0f} s)")
     return rows
 
@@ -217,8 +240,12 @@ def summarize(rows: list[dict]) -> dict[str, Any]:
         for k, v in r["seconds"].items():
             secs.setdefault(k, []).append(v)
     return {
-        "n": len(rows), "median": float(np.median(e)), "acc10": float(np.mean(e < 10)),
-        "acc15": float(np.mean(e < 15)), "acc30": float(np.mean(e < 30)), "ok": float(ok.mean()),
+        "n": len(rows),
+        "median": float(np.median(e)),
+        "acc10": float(np.mean(e < 10)),
+        "acc15": float(np.mean(e < 15)),
+        "acc30": float(np.mean(e < 30)),
+        "ok": float(ok.mean()),
         "ok_prec30": float(np.mean(eu[ok] < 30)) if ok.any() else float("nan"),
         "retrieval": None if all(i is None for i in ious) else float(np.mean([(i or 0) > 0.5 for i in ious])),
         "seconds": float(np.mean(secs.get("total", [0.0]))),
@@ -240,8 +267,9 @@ def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
     for m in ("full", "oracle-crop"):
         if m in by_m:
             name = f"{m}, any answer"
-            by_m[name] = [{**r, "err": r["err_unfiltered"], "status": "ok" if r["R"] is not None else "failed"}
-                          for r in by_m[m]]
+            by_m[name] = [
+                {**r, "err": r["err_unfiltered"], "status": "ok" if r["R"] is not None else "failed"} for r in by_m[m]
+            ]
             methods = list(methods) + [name]
     lines.append(f"**{protocol} protocol**, {len(by_m[methods[0]])} pairs")
     lines.append("")
@@ -249,8 +277,10 @@ def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
     lines.append("|---|---|---|---|---|---|---|---|---|")
     for m in methods:
         s = summarize(by_m[m])
-        lines.append(f"| {m} | {_fmt(s['median'], 1)} | {_fmt(s['acc10'])} | {_fmt(s['acc15'])} | {_fmt(s['acc30'])} | "
-                     f"{_fmt(s['ok'])} | {_fmt(s['ok_prec30'])} | {_fmt(s['retrieval'])} | {_fmt(s['seconds'], 1)} |")
+        lines.append(
+            f"| {m} | {_fmt(s['median'], 1)} | {_fmt(s['acc10'])} | {_fmt(s['acc15'])} | {_fmt(s['acc30'])} | "
+            f"{_fmt(s['ok'])} | {_fmt(s['ok_prec30'])} | {_fmt(s['retrieval'])} | {_fmt(s['seconds'], 1)} |"
+        )
     if protocol == "paper":
         for name, med, a30, a15 in PAPER_ROWS:
             lines.append(f"| {name} | {med:.1f} | – | {a15:.2f} | {a30:.2f} | – | – | – | – |")
@@ -262,8 +292,10 @@ def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
         lines.append("|---|---|---|---|---|---|")
         for m in methods:
             s = summarize([r for r in by_m[m] if r["angle_gt"] < 90])
-            lines.append(f"| {m} | {s['n']} | {_fmt(s.get('median'), 1)} | {_fmt(s.get('acc15'))} | "
-                         f"{_fmt(s.get('acc30'))} | {_fmt(s.get('ok_prec30'))} |")
+            lines.append(
+                f"| {m} | {s['n']} | {_fmt(s.get('median'), 1)} | {_fmt(s.get('acc15'))} | "
+                f"{_fmt(s.get('acc30'))} | {_fmt(s.get('ok_prec30'))} |"
+            )
     lines.append("")
     lines.append("Per object (median ° / Acc15 / Acc30):")
     lines.append("")
@@ -285,8 +317,9 @@ def tables(rows: list[dict], protocol: str, methods: list[str]) -> str:
         lines.append("|---|" + "---|" * (len(names) + 1))
         for m in stage_rows:
             s = summarize(by_m[m])
-            lines.append(f"| {m} | " + " | ".join(_fmt(s["stages"].get(k), 2) for k in names)
-                         + f" | {_fmt(s['seconds'], 2)} |")
+            lines.append(
+                f"| {m} | " + " | ".join(_fmt(s["stages"].get(k), 2) for k in names) + f" | {_fmt(s['seconds'], 2)} |"
+            )
         lines.append("")
     return "\n".join(lines)
 
@@ -326,11 +359,18 @@ def run_demo(root: Path, cfg, methods: list[str]) -> list[dict]:
         if m == "global-only" and d.ok and d.proposals:
             cand = int(np.argmax([p["global"] for p in d.proposals]))
         res = pose_from_detection(d, Kp, Kt, cfg, candidate=cand)
-        out.append({"method": m, "status": res.status, "reason": res.reason,
-                    "err": err(res.R) if (res.ok and res.R is not None) else 90.0,
-                    "err_unfiltered": err(res.R) if res.R is not None else None,
-                    "box": None if res.box is None else [round(float(v), 1) for v in res.box],
-                    "num_inliers": res.num_inliers, "seconds": time.perf_counter() - t0})
+        out.append(
+            {
+                "method": m,
+                "status": res.status,
+                "reason": res.reason,
+                "err": err(res.R) if (res.ok and res.R is not None) else 90.0,
+                "err_unfiltered": err(res.R) if res.R is not None else None,
+                "box": None if res.box is None else [round(float(v), 1) for v in res.box],
+                "num_inliers": res.num_inliers,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
     return out
 
 
@@ -351,8 +391,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-demo", action="store_true", help="skip the POPE demo pair")
     ap.add_argument("--out", default=None, help="markdown results file")
     ap.add_argument("--json", default=None, help="per-pair results (JSON)")
-    ap.add_argument("--cache", default=str(HERE.parent / "out" / "lmo_cache.jsonl"),
-                    help="per-pair cache (JSON lines); '' disables")
+    ap.add_argument(
+        "--cache", default=str(ROOT / "out" / "lmo_cache.jsonl"), help="per-pair cache (JSON lines); '' disables"
+    )
     args = ap.parse_args(argv)
 
     from popesfm.config import apply_overrides
@@ -370,15 +411,17 @@ def main(argv: list[str] | None = None) -> int:
     methods = [m for m in args.methods.split(",") if m]
     objects = [int(o) for o in args.objects.split(",") if o]
     cache = Cache(Path(args.cache) if args.cache else None)
-    md = [f"Matcher `{cfg.models.matcher}`, descriptor `{cfg.models.descriptor}`, segmenter "
-          f"`{cfg.models.segmenter}`, device `{args.device}`; overrides: {args.overrides or 'none'}.", ""]
+    md = [
+        f"Matcher `{cfg.models.matcher}`, descriptor `{cfg.models.descriptor}`, segmenter "
+        f"`{cfg.models.segmenter}`, device `{args.device}`; overrides: {args.overrides or 'none'}.",
+        "",
+    ]
     all_rows: dict[str, list[dict]] = {}
     t0 = time.perf_counter()
     for proto in [p for p in args.protocol.split(",") if p]:
         pairs = make_pairs(data, proto, args.pairs_per_bin, objects, seed=args.seed)
         print(f"{proto}: {len(pairs)} pairs", flush=True)
-        rows = run_pairs(pairs, data, methods, cfg, cache, args.oracle,
-                         log=lambda s: print(s, flush=True))
+        rows = run_pairs(pairs, data, methods, cfg, cache, args.oracle, log=lambda s: print(s, flush=True))
         all_rows[proto] = rows
         md.append(tables(rows, proto, methods + (["oracle-crop"] if args.oracle else [])))
     demo = None
@@ -389,10 +432,15 @@ def main(argv: list[str] | None = None) -> int:
         md.append("| method | status | rotation error ° | box | inliers | s |")
         md.append("|---|---|---|---|---|---|")
         for r in demo:
-            md.append(f"| {r['method']} | {r['status']} | {r['err']:.1f}"
-                      + (f" (unfiltered {r['err_unfiltered']:.1f})" if r.get("err_unfiltered") is not None
-                         and r["status"] != "ok" else "")
-                      + f" | {r.get('box')} | {r.get('num_inliers', '–')} | {r['seconds']:.1f} |")
+            md.append(
+                f"| {r['method']} | {r['status']} | {r['err']:.1f}"
+                + (
+                    f" (unfiltered {r['err_unfiltered']:.1f})"
+                    if r.get("err_unfiltered") is not None and r["status"] != "ok"
+                    else ""
+                )
+                + f" | {r.get('box')} | {r.get('num_inliers', '–')} | {r['seconds']:.1f} |"
+            )
         md.append("")
     md.append(f"Wall time of this run: {time.perf_counter() - t0:.0f} s (cached pairs are not recomputed).")
     text = "\n".join(md)
@@ -402,8 +450,9 @@ def main(argv: list[str] | None = None) -> int:
         Path(args.out).write_text(text + "\n")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"config": asdict(cfg), "rows": all_rows, "demo": demo}, indent=1,
-                                              default=str))
+        Path(args.json).write_text(
+            json.dumps({"config": asdict(cfg), "rows": all_rows, "demo": demo}, indent=1, default=str)
+        )
     return 0
 
 

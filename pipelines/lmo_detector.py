@@ -8,8 +8,9 @@ final (refined) box is right.  ``--set detect.top_k=10`` etc. compare settings o
 
 Example::
 
-    .venv/bin/python pipelines/lmo_detector.py --protocol paper --out out/lmo_detector.md
+    python -m pipelines.lmo_detector --protocol paper --out out/lmo_detector.md
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,13 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent))
-
-from lmo_pairs import box_iou, load_lmo, make_pairs, prompt_crop  # noqa: E402
-
-SHARED = HERE.parent.parent / "shared" / "data"
+from .datasets import SHARED, box_iou, load_lmo, make_pairs, prompt_crop
 
 
 def run(data_root: Path, protocol: str, overrides: list[str], log=print) -> list[dict]:
@@ -50,17 +45,24 @@ def run(data_root: Path, protocol: str, overrides: list[str], log=print) -> list
         good = [j for j in range(len(props)) if ious[j] > 0.5]
         reranked = [j for j, p in enumerate(props) if p["criterion"] is not None]
         winner = max(reranked, key=lambda j: props[j]["criterion"]) if reranked else None
-        rows.append({
-            "id": pair.id, "obj": pair.obj_id, "proposals": len(props), "covered": bool(good),
-            "gt_rank": min(order.index(j) for j in good) if good else None,
-            "winner_right": winner is not None and ious[winner] > 0.5,
-            "final_right": d.box is not None and box_iou(d.box, pair.box_b) > 0.5,
-            "criteria": [(order.index(j), float(props[j]["criterion"]), round(ious[j], 3)) for j in reranked],
-            "seconds": round(float(d.seconds.get("total", 0.0)), 2),
-        })
+        rows.append(
+            {
+                "id": pair.id,
+                "obj": pair.obj_id,
+                "proposals": len(props),
+                "covered": bool(good),
+                "gt_rank": min(order.index(j) for j in good) if good else None,
+                "winner_right": winner is not None and ious[winner] > 0.5,
+                "final_right": d.box is not None and box_iou(d.box, pair.box_b) > 0.5,
+                "criteria": [(order.index(j), float(props[j]["criterion"]), round(ious[j], 3)) for j in reranked],
+                "seconds": round(float(d.seconds.get("total", 0.0)), 2),
+            }
+        )
         r = rows[-1]
-        log(f"{pair.id}: {r['proposals']} proposals, covered {r['covered']}, GT rank {r['gt_rank']}, "
-            f"winner right {r['winner_right']}, final right {r['final_right']} ({time.perf_counter() - t0:.0f} s)")
+        log(
+            f"{pair.id}: {r['proposals']} proposals, covered {r['covered']}, GT rank {r['gt_rank']}, "
+            f"winner right {r['winner_right']}, final right {r['final_right']} ({time.perf_counter() - t0:.0f} s)"
+        )
     return rows
 
 
@@ -83,15 +85,26 @@ def table(rows: list[dict], top_k: int, title: str) -> str:
     fewer = [k for k in (1, 3) if k < top_k]
     fin = np.mean([r["final_right"] for r in rows])
     props = np.mean([r["proposals"] for r in rows])
-    return "\n".join([
-        f"**{title}**, {n} pairs, {props:.1f} proposals per frame",
-        "",
-        f"| object covered by a proposal | GT retrieved top-1 | GT in the re-ranked top-{top_k} | GT in top-10 | "
-        "re-rank winner right | final box right (after refinement) |",
-        "|---|---|---|---|---|---|",
-        f"| {cov:.2f} | {top1:.2f} | {in_k:.2f} | {in_10:.2f} | {win:.2f} | {fin:.2f} |",
-        ""] + ([f"Had only the k best retrieved been re-ranked (same criteria): "
-                + ", ".join(f"k={k}: winner right {win_at(k):.2f}" for k in fewer), ""] if fewer else []))
+    return "\n".join(
+        [
+            f"**{title}**, {n} pairs, {props:.1f} proposals per frame",
+            "",
+            f"| object covered by a proposal | GT retrieved top-1 | GT in the re-ranked top-{top_k} | GT in top-10 | "
+            "re-rank winner right | final box right (after refinement) |",
+            "|---|---|---|---|---|---|",
+            f"| {cov:.2f} | {top1:.2f} | {in_k:.2f} | {in_10:.2f} | {win:.2f} | {fin:.2f} |",
+            "",
+        ]
+        + (
+            [
+                "Had only the k best retrieved been re-ranked (same criteria): "
+                + ", ".join(f"k={k}: winner right {win_at(k):.2f}" for k in fewer),
+                "",
+            ]
+            if fewer
+            else []
+        )
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""How well-posed is two-view relative pose on LM-O objects?  A diagnostic for issue #4.
+"""How well-posed is two-view relative pose on LM-O objects?  Why two-view pose does not beat the identity.
 
 Takes the detector out of the question (the target crop is the GT ``bbox_visib``, enlarged 30 %, like
 ``pipelines/lmo.py``'s ``oracle-crop`` row; the masks are the GT boxes) and asks what the geometry can do with
@@ -26,8 +26,9 @@ Pose convention: ``X_b = R X_a + t`` (camera a = prompt, camera b = target, Open
 
 Example::
 
-    .venv/bin/python pipelines/lmo_geometry.py --out out/lmo_geometry.md
+    python -m pipelines.lmo_geometry --out out/lmo_geometry.md
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,13 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent))
-
-from lmo_pairs import OBJECTS, load_lmo, make_pairs, prompt_crop, symmetric_rotation_error  # noqa: E402
-
-SHARED = HERE.parent.parent / "shared" / "data"
+from .datasets import SHARED, load_lmo, make_pairs, prompt_crop, symmetric_rotation_error
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -92,7 +87,7 @@ def map_identity_prior(xa: np.ndarray, xb: np.ndarray, f: float, sigma_px: float
     def res(p):
         R = Rotation.from_rotvec(p[:3]).as_matrix()
         r = sampson_px(R, p[3:], xa, xb, f) / sigma_px
-        return np.r_[np.sqrt(np.log1p(r ** 2)), p[:3] / s_r]
+        return np.r_[np.sqrt(np.log1p(r**2)), p[:3] / s_r]
 
     best = None
     for t0 in ([1, 0, 0], [0, 1, 0], [0, 0, 1]):
@@ -124,21 +119,33 @@ def run(data_root: Path, matcher: str, protocols: list[str], gt_px: float, prior
             ba = crop.from_full(pair.box_a.reshape(2, 2)).ravel()
             pm = np.zeros(crop.image.shape[:2], bool)
             x0, y0, x1, y1 = np.round(ba).astype(int)
-            pm[max(y0, 0):y1, max(x0, 0):x1] = True
+            pm[max(y0, 0) : y1, max(x0, 0) : x1] = True
             pc = det.prepare_prompt(crop.image, crop.K, pm)
             tm = np.zeros(target.shape[:2], bool)
             x0, y0, x1, y1 = np.round(pair.box_b).astype(int)
-            tm[max(y0, 0):y1, max(x0, 0):x1] = True
-            tc = make_crop(target, pair.box_b, K=data.K[pair.frame_b], size=cfg.detect.crop_size, mask=tm,
-                           enlarge=cfg.detect.crop_enlarge)
+            tm[max(y0, 0) : y1, max(x0, 0) : x1] = True
+            tc = make_crop(
+                target,
+                pair.box_b,
+                K=data.K[pair.frame_b],
+                size=cfg.detect.crop_size,
+                mask=tm,
+                enlarge=cfg.detect.crop_enlarge,
+            )
             m = det._match(pc, tc.image, tc.mask)
             k0, k1, K0, K1 = m.kpts0, m.kpts1, pc.K, tc.K
             err = {"identity": symmetric_rotation_error(data, pair, np.eye(3))}
-            row = {"protocol": proto, "id": pair.id, "obj": pair.obj_id, "angle_gt": pair.angle_gt,
-                   "matches": len(k0), "err": err}
+            row = {
+                "protocol": proto,
+                "id": pair.id,
+                "obj": pair.obj_id,
+                "angle_gt": pair.angle_gt,
+                "matches": len(k0),
+                "err": err,
+            }
             row["gt_inplane"], row["gt_outplane"] = gt_split(pair, data.K[pair.frame_a], data.K[pair.frame_b])
 
-            def e_of(res):
+            def e_of(res, pair=pair):
                 return symmetric_rotation_error(data, pair, res.R) if res.R is not None else 90.0
 
             scale = K1[0, 0] / f_orig  # crop pixels per original pixel
@@ -148,38 +155,54 @@ def run(data_root: Path, matcher: str, protocols: list[str], gt_px: float, prior
                 err["essential"] = e_of(relative_pose(k0, k1, K0, K1, TwoViewConfig()))
                 for thr in (1.0, 4.0):
                     err[f"essential, thr {thr:g} px"] = e_of(
-                        relative_pose(k0, k1, K0, K1, TwoViewConfig(max_error_px=thr * scale)))
+                        relative_pose(k0, k1, K0, K1, TwoViewConfig(max_error_px=thr * scale))
+                    )
                 e_gt = np.abs(sampson_px(pair.R_gt, pair.t_gt, xa, xb, f_orig))
                 good = e_gt < gt_px
                 row["gt_consistent"] = float(good.mean())
                 if good.sum() >= 8:
-                    r = relative_pose(k0[good], k1[good], K0, K1,
-                                      TwoViewConfig(max_error_px=gt_px * scale, detect_degenerate=False))
+                    r = relative_pose(
+                        k0[good], k1[good], K0, K1, TwoViewConfig(max_error_px=gt_px * scale, detect_degenerate=False)
+                    )
                     err["essential on GT-consistent matches"] = e_of(r)
                     if r.R is not None:
                         e_est = np.abs(sampson_px(r.R, r.t, xa[good], xb[good], f_orig))
-                        row["est_fits_better"] = bool(np.mean(e_est ** 2) < np.mean(e_gt[good] ** 2))
+                        row["est_fits_better"] = bool(np.mean(e_est**2) < np.mean(e_gt[good] ** 2))
                 err["MAP, identity prior"] = symmetric_rotation_error(
-                    data, pair, map_identity_prior(xa, xb, f_orig, 1.0, prior_deg))
+                    data, pair, map_identity_prior(xa, xb, f_orig, 1.0, prior_deg)
+                )
             rows.append(row)
-            log(f"{pair.id} gt {pair.angle_gt:5.1f} matches {len(k0):4d} "
+            log(
+                f"{pair.id} gt {pair.angle_gt:5.1f} matches {len(k0):4d} "
                 + " ".join(f"{k.split(',')[0][:10]}={v:.0f}" for k, v in err.items())
-                + f" ({time.perf_counter() - t_start:.0f} s)")
+                + f" ({time.perf_counter() - t_start:.0f} s)"
+            )
     return {"rows": rows, "matcher": matcher, "gt_px": gt_px, "prior_deg": prior_deg}
 
 
-METHODS = ["identity", "essential", "essential, thr 1 px", "essential, thr 4 px",
-           "essential on GT-consistent matches", "MAP, identity prior"]
+METHODS = [
+    "identity",
+    "essential",
+    "essential, thr 1 px",
+    "essential, thr 4 px",
+    "essential on GT-consistent matches",
+    "MAP, identity prior",
+]
 
 
 def table(result: dict) -> str:
     rows = result["rows"]
-    out = [f"Matcher `{result['matcher']}`, oracle crops (GT `bbox_visib`); GT-consistent = Sampson error < "
-           f"{result['gt_px']:g} px (original pixels) under the GT pose; MAP prior sigma {result['prior_deg']:g} deg. "
-           "A pair without a model counts 90 deg.", ""]
-    sets = [("paper", lambda r: r["protocol"] == "paper"),
-            ("wide, pairs < 90 deg", lambda r: r["protocol"] == "wide" and r["angle_gt"] < 90),
-            ("wide, all", lambda r: r["protocol"] == "wide")]
+    out = [
+        f"Matcher `{result['matcher']}`, oracle crops (GT `bbox_visib`); GT-consistent = Sampson error < "
+        f"{result['gt_px']:g} px (original pixels) under the GT pose; MAP prior sigma {result['prior_deg']:g} deg. "
+        "A pair without a model counts 90 deg.",
+        "",
+    ]
+    sets = [
+        ("paper", lambda r: r["protocol"] == "paper"),
+        ("wide, pairs < 90 deg", lambda r: r["protocol"] == "wide" and r["angle_gt"] < 90),
+        ("wide, all", lambda r: r["protocol"] == "wide"),
+    ]
     out.append("| pairs | n | method | median ° | Acc10 | Acc15 | Acc30 |")
     out.append("|---|---|---|---|---|---|---|")
     for name, sel in sets:
@@ -188,20 +211,24 @@ def table(result: dict) -> str:
             continue
         for m in METHODS:
             e = np.array([r["err"].get(m, 90.0) for r in rs])
-            out.append(f"| {name} | {len(rs)} | {m} | {np.median(e):.1f} | {np.mean(e < 10):.2f} | "
-                       f"{np.mean(e < 15):.2f} | {np.mean(e < 30):.2f} |")
+            out.append(
+                f"| {name} | {len(rs)} | {m} | {np.median(e):.1f} | {np.mean(e < 10):.2f} | "
+                f"{np.mean(e < 15):.2f} | {np.mean(e < 30):.2f} |"
+            )
     out.append("")
     for name, sel in sets[:2]:
         rs = [r for r in rows if sel(r)]
         gc = [r["gt_consistent"] for r in rs if "gt_consistent" in r]
         fb = [r["est_fits_better"] for r in rs if "est_fits_better" in r]
         if gc:
-            out.append(f"- {name}: median share of matches consistent with the GT pose {np.median(gc):.2f}; the "
-                       f"pose estimated from the GT-consistent matches explains them better than the GT pose in "
-                       f"{np.mean(fb):.0%} of {len(fb)} pairs; GT rotation in the object-centred frame: median "
-                       f"in-plane {np.median([r['gt_inplane'] for r in rs]):.1f} deg, out-of-plane "
-                       f"{np.median([r['gt_outplane'] for r in rs]):.1f} deg (identity's error: "
-                       f"{np.median([r['err']['identity'] for r in rs]):.1f} deg).")
+            out.append(
+                f"- {name}: median share of matches consistent with the GT pose {np.median(gc):.2f}; the "
+                f"pose estimated from the GT-consistent matches explains them better than the GT pose in "
+                f"{np.mean(fb):.0%} of {len(fb)} pairs; GT rotation in the object-centred frame: median "
+                f"in-plane {np.median([r['gt_inplane'] for r in rs]):.1f} deg, out-of-plane "
+                f"{np.median([r['gt_outplane'] for r in rs]):.1f} deg (identity's error: "
+                f"{np.median([r['err']['identity'] for r in rs]):.1f} deg)."
+            )
     out.append("")
     return "\n".join(out)
 
@@ -218,8 +245,14 @@ def main(argv: list[str] | None = None) -> int:
     if not (Path(args.data) / "lmo").is_dir():
         print(f"error: no LM-O data under {args.data}", file=sys.stderr)
         return 2
-    res = run(Path(args.data), args.matcher, [p for p in args.protocol.split(",") if p], args.gt_px, args.prior_deg,
-              log=lambda s: print(s, flush=True))
+    res = run(
+        Path(args.data),
+        args.matcher,
+        [p for p in args.protocol.split(",") if p],
+        args.gt_px,
+        args.prior_deg,
+        log=lambda s: print(s, flush=True),
+    )
     text = table(res)
     print(text)
     if args.out:

@@ -1,13 +1,14 @@
 """Screenshot of the viewer for the README (docs/viewer.png), taken in headless chromium.
 
-    python pipelines/viewer_screenshot.py --out OUT            # a real reconstruction output folder
-    python pipelines/viewer_screenshot.py                      # no OUT: a synthetic scene's ground truth
+    python -m pipelines.viewer_screenshot --out OUT            # a real reconstruction output folder
+    python -m pipelines.viewer_screenshot                      # no OUT: a synthetic scene's ground truth
 
 Without ``--out`` a synthetic scene (popesfm.synthetic) is rendered and an output folder is written from its
 *ground truth*: the exact cameras, and points sampled on the target box's faces, coloured from the views that
 see them.  That shows what the viewer draws; it is not a reconstruction result (rerun with ``--out`` on a
 ``popesfm reconstruct`` output for that).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -57,8 +58,7 @@ def output_from_ground_truth(scene: Path, out: Path, n_points: int = 40_000, see
     lay.masks.mkdir(parents=True, exist_ok=True)
     for k, e in enumerate(entries, start=1):
         K = e["K"]
-        cam = pycolmap.Camera.create_from_model_name(k, "PINHOLE", float(K[0, 0]), int(e["width"]),
-                                                      int(e["height"]))
+        cam = pycolmap.Camera.create_from_model_name(k, "PINHOLE", float(K[0, 0]), int(e["width"]), int(e["height"]))
         cam.params = [K[0, 0], K[1, 1], K[0, 2], K[1, 2]]
         rec.add_camera_with_trivial_rig(cam)
         R, t = e["R"], e["t"]
@@ -90,11 +90,15 @@ def output_from_ground_truth(scene: Path, out: Path, n_points: int = 40_000, see
             rec.image(k).set_point3D_for_point2D(j, pid)
     write_model_atomic(rec, lay.sparse)
     views = [{"name": e["name"], "status": "registered", "reason": "", "seconds": {}} for e in gt["images"]]
-    report = {"version": 1, "images_dir": str((scene / "images").resolve()),
-              "prompt": {"name": gt["prompt"]["name"], "path": str(Path(gt["prompt"]["path"]).resolve())},
-              "views": views, "totals": {"registered": len(views), "views": len(views),
-                                          "points": rec.num_points3D()},
-              "config": {"source": "synthetic ground truth (pipelines/viewer_screenshot.py)"}, "finished": True}
+    report = {
+        "version": 1,
+        "images_dir": str((scene / "images").resolve()),
+        "prompt": {"name": gt["prompt"]["name"], "path": str(Path(gt["prompt"]["path"]).resolve())},
+        "views": views,
+        "totals": {"registered": len(views), "views": len(views), "points": rec.num_points3D()},
+        "config": {"source": "synthetic ground truth (pipelines/viewer_screenshot.py)"},
+        "finished": True,
+    }
     atomic_write_json(lay.report, report)
     return out
 
@@ -103,8 +107,8 @@ def render_screenshot(out_dir: Path, png: Path, chromium: str | None = None, sho
     """Serve ``out_dir`` with the viewer, load it in headless chromium, save the page as ``png``."""
     from _browser import Browser
 
-    from popesfm.viewer import _load_mask, _load_rgb, view_output
     from popesfm.sfm.state import OutputLayout, read_report
+    from popesfm.viewer import _load_mask, _load_rgb, view_output
 
     viewer = view_output(out_dir, port=0, block=False, verbose=False)
     try:
@@ -130,14 +134,14 @@ def render_screenshot(out_dir: Path, png: Path, chromium: str | None = None, sho
     return png
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=None, help="output folder to show (default: synthetic GT)")
     ap.add_argument("--png", type=Path, default=ROOT / "docs" / "viewer.png")
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--show", default=None, help="view shown in the current-view panel")
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="popesfm-shot-") as tmp:
         out = args.out
         if out is None:
@@ -151,4 +155,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

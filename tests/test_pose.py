@@ -173,8 +173,8 @@ def test_cli_pose_writes_json_and_pictures(tmp_path, scene, models):
 @pytest.mark.data
 def test_lmo_pairs(shared_data, cfg, models):
     """A few real LM-O pairs: the pipeline runs end to end and finds the object."""
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "pipelines"))
-    from lmo_pairs import box_iou, load_lmo, make_pairs, prompt_crop, symmetric_rotation_error
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from pipelines.datasets import box_iou, load_lmo, make_pairs, prompt_crop, symmetric_rotation_error
 
     from popesfm.io import load_image
 
