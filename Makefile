@@ -8,7 +8,7 @@ STAMP := $(VENV)/.popesfm-installed
 TEST_STAMP := $(VENV)/.popesfm-test-installed
 DEMO_OUT ?= demo_out
 
-.PHONY: install demo test test-all sysdeps test-sysdeps clean
+.PHONY: install demo test test-all lint sysdeps test-sysdeps clean
 
 # System libraries: open3d needs libusb-1.0 (Debian libusb-1.0-0). Installed when missing and we are root.
 sysdeps:
@@ -51,7 +51,14 @@ test-sysdeps:
 demo: $(STAMP)
 	$(VENV)/bin/popesfm demo --out $(DEMO_OUT)
 
-test: $(TEST_STAMP) test-sysdeps
+# Lint, format and type checks (settings in pyproject.toml; .pre-commit-config.yaml runs the same).
+LINT_PATHS := popesfm pipelines examples tests
+lint: $(TEST_STAMP)
+	$(VENV)/bin/ruff check $(LINT_PATHS)
+	$(VENV)/bin/ruff format --check $(LINT_PATHS)
+	$(VENV)/bin/mypy popesfm
+
+test: $(TEST_STAMP) test-sysdeps lint
 	OMP_WAIT_POLICY=PASSIVE $(PY) -m pytest -q -m "not slow"
 
 test-all: $(TEST_STAMP) test-sysdeps
