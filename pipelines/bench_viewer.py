@@ -110,7 +110,8 @@ def simulate(observer, rec, steps: int, work_ms: float, n_views: int) -> dict:
 
 
 def part1(args) -> list[str]:
-    from popesfm.viewer import LiveViewer, ReconstructionObserver, ViewerConfig
+    from popesfm.sfm.observer import ReconstructionObserver
+    from popesfm.viewer import LiveViewer, ViewerConfig
 
     print(f"building a model with {args.points} points x {args.views} views ...", flush=True)
     rec = build_model(args.views, args.points)
@@ -161,14 +162,14 @@ def part1(args) -> list[str]:
         "|---|---|---|---|---|---|---|",
         *rows,
         "",
-        f"One model copy in the mapper thread: cameras + C++ PLY export of the points {ms(t_fast)} ms (default); "
+        f"One model copy in the mapper thread: cameras + the points read through pycolmap {ms(t_fast)} ms (default); "
         f"C++ model copy {ms(t_copy)} ms (filters on), then walked in the viewer thread in {ms(t_walk)} ms.",
     ]
     return head
 
 
 def part2(args) -> list[str]:
-    from popesfm.progress import CompositeObserver
+    from popesfm.sfm.observer import CompositeObserver
     from popesfm.sfm.mapper import ReconstructConfig, reconstruct
     from popesfm.synthetic import SceneConfig, generate_scene, load_gt
     from popesfm.viewer import LiveViewer

@@ -103,7 +103,8 @@ def render_screenshot(out_dir: Path, png: Path, chromium: str | None = None, sho
     """Serve ``out_dir`` with the viewer, load it in headless chromium, save the page as ``png``."""
     from _browser import Browser
 
-    from popesfm.viewer import _load_mask, _load_rgb, view_output
+    from popesfm.viewer import view_output
+    from popesfm.viewer.scene import load_mask, load_rgb
     from popesfm.sfm.state import OutputLayout, read_report
 
     viewer = view_output(out_dir, port=0, block=False, verbose=False)
@@ -112,9 +113,9 @@ def render_screenshot(out_dir: Path, png: Path, chromium: str | None = None, sho
         names = [v["name"] for v in report["views"] if v.get("status") == "registered"]
         name = show or (names[len(names) // 2] if names else None)
         if name is not None:
-            img = _load_rgb(Path(report["images_dir"]) / name, 640)
+            img = load_rgb(Path(report["images_dir"]) / name, 640)
             mp = OutputLayout(out_dir).mask_path(name)
-            viewer.show_view(name, img, _load_mask(mp) if mp.is_file() else None, stage="retrieved mask")
+            viewer.show_view(name, img, load_mask(mp) if mp.is_file() else None, stage="retrieved mask")
         viewer.wait_until_idle(60)
         with Browser(width=1600, height=900, binary=chromium, timeout=60) as b:
             b.goto(viewer.url)

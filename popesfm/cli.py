@@ -196,8 +196,9 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     and reasons), OUT/masks/, OUT/points.ply. Interrupted runs continue with --resume.
     """
     from .models.weights import MissingWeightsError
-    from .progress import CompositeObserver, ProgressObserver
+    from .progress import ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from .sfm.observer import CompositeObserver
 
     if resume and overwrite:
         raise UserError("--resume and --overwrite exclude each other")
@@ -326,8 +327,9 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
 
     from .eval.reconstruction import evaluate_poses, poses_of
     from .models.weights import MissingWeightsError
-    from .progress import CompositeObserver, ProgressObserver
+    from .progress import ProgressObserver
     from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from .sfm.observer import CompositeObserver
     from .synthetic import SceneConfig, generate_scene, load_gt
 
     root = Path(out)

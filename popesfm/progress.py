@@ -1,11 +1,13 @@
 """Progress display of a reconstruction (a rich progress bar) as an observer of the mapper.
 
-Observers receive ``on_start(view_names, prompt_name)``, ``on_stage(view_name, stage, image=None,
-mask=None)``, ``on_update(reconstruction, report)`` and ``on_finish(report)``; the live viewer is another.
+:class:`ProgressObserver` implements :class:`popesfm.sfm.observer.ObserverProtocol` structurally (no import of
+``sfm``: this module sits in the bottom layer); the live viewer is another observer, and
+:class:`popesfm.sfm.observer.CompositeObserver` forwards to both.
 """
 from __future__ import annotations
 
 import sys
+from typing import Any
 
 
 class ProgressObserver:
@@ -18,7 +20,7 @@ class ProgressObserver:
         self._task = None
         self._last_plain = ""
 
-    def on_start(self, view_names, prompt_name) -> None:
+    def on_start(self, view_names: list[str], prompt_name: str) -> None:
         self.total = len(view_names)
         if not self.enabled:
             return
@@ -32,7 +34,7 @@ class ProgressObserver:
         else:
             print(f"popesfm: {self.total} views, prompt {prompt_name}", file=sys.stderr, flush=True)
 
-    def on_stage(self, view_name, stage, image=None, mask=None) -> None:
+    def on_stage(self, view_name: str, stage: str, image: Any = None, mask: Any = None) -> None:
         if not self.enabled:
             return
         text = f"{stage} {view_name}".strip()
@@ -42,7 +44,7 @@ class ProgressObserver:
             self._last_plain = stage
             print(f"popesfm: {stage}", file=sys.stderr, flush=True)
 
-    def on_update(self, rec, report) -> None:
+    def on_update(self, rec: Any, report: dict) -> None:
         if not self.enabled:
             return
         reg = report.get("totals", {}).get("registered", 0)
@@ -52,38 +54,9 @@ class ProgressObserver:
             print(f"popesfm: registered {reg}/{self.total}, {report.get('totals', {}).get('points', 0)} points",
                   file=sys.stderr, flush=True)
 
-    def on_finish(self, report) -> None:
+    def on_finish(self, report: dict) -> None:
         if self._progress is not None:
             self._progress.update(self._task, completed=report.get("totals", {}).get("registered", 0),
                                   description="done")
             self._progress.stop()
             self._progress = None
-
-
-class CompositeObserver:
-    """Forwards every event to several observers; one failing observer never stops the others."""
-
-    def __init__(self, *observers):
-        self.observers = [o for o in observers if o is not None]
-
-    def _call(self, name, *args, **kwargs):
-        for o in self.observers:
-            fn = getattr(o, name, None)
-            if fn is None:
-                continue
-            try:
-                fn(*args, **kwargs)
-            except Exception as exc:  # pragma: no cover - defensive
-                print(f"popesfm: warning: {type(o).__name__}.{name}: {exc}", file=sys.stderr)
-
-    def on_start(self, *a, **k):
-        self._call("on_start", *a, **k)
-
-    def on_stage(self, *a, **k):
-        self._call("on_stage", *a, **k)
-
-    def on_update(self, *a, **k):
-        self._call("on_update", *a, **k)
-
-    def on_finish(self, *a, **k):
-        self._call("on_finish", *a, **k)

@@ -293,7 +293,7 @@ def test_viewer_websocket_refuses_other_origins(live):
 
 
 def test_wider_hosts_need_the_same_origin():
-    from popesfm.viewer_access import refusal
+    from popesfm.viewer.access import refusal
 
     assert refusal("0.0.0.0", "192.168.1.5:8080", None) == ""
     assert refusal("0.0.0.0", "192.168.1.5:8080", "http://192.168.1.5:8080") == ""

@@ -299,7 +299,7 @@ def _scene_pixels(img: np.ndarray) -> int:
 
 def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browser):
     """`reconstruct --viewer` in a real browser: after more views are registered the page shows more."""
-    from popesfm.progress import CompositeObserver
+    from popesfm.sfm.observer import CompositeObserver
     from popesfm.viewer import LiveViewer, ViewerConfig
 
     b = browser

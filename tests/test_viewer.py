@@ -20,9 +20,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from popesfm.sfm.state import OutputLayout, atomic_write_json, write_model_atomic
-from popesfm.viewer import (LiveViewer, ObserverProtocol, ReconstructionObserver, SceneSnapshot, ViewerConfig,
-                            camera_views_from_reconstruction, filter_points, overlay_mask,
-                            points_from_reconstruction, view_output, world_from_cam, wxyz_from_matrix)
+from popesfm.sfm.observer import ObserverProtocol, ReconstructionObserver
+from popesfm.viewer import (LiveViewer, SceneSnapshot, ViewerConfig, camera_views_from_reconstruction, filter_points,
+                            overlay_mask, points_from_reconstruction, view_output, world_from_cam, wxyz_from_matrix)
 
 from _browser import count_color
 

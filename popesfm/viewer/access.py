@@ -1,4 +1,5 @@
-"""Who may talk to the viewer: a browser page from another site must not read a running viewer.
+"""Who may talk to the viewer, and which files it opens: a browser page from another site must not read a
+running viewer, and a report.json must not make it open files outside the run's images.
 
 The viewer is a viser server (HTTP for the page, a WebSocket for the scene). A server on 127.0.0.1 is
 still reachable from every web page open in the user's browser (``fetch`` and ``new WebSocket`` to
@@ -14,6 +15,9 @@ So every request's handshake is checked before viser sees it:
 
 Refused requests get ``403 Forbidden``. viser has no hook for this, so :func:`guarded_serve` wraps the
 ``process_request`` that viser hands to ``websockets.asyncio.server.serve`` while a server starts.
+
+Files: :func:`view_image_path` resolves a view's name to an image file of the images folder (or the prompt
+image the run was given), never anything else, whatever the report says.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ import ipaddress
 import socket
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -128,3 +133,26 @@ def network_addresses() -> list[str]:
         if a not in out and not is_loopback(a) and not a.startswith("fe80"):
             out.append(a)
     return out
+
+
+def view_image_path(report: dict[str, Any], name: str, prompt_name: str | None) -> Path | None:
+    """The image file of view ``name`` of a run with ``report`` (``images_dir``, ``prompt.path``), or
+    ``None``: only an image file of the images folder (or the prompt image the run was given) is ever
+    opened, whatever the report says."""
+    from ..io import IMAGE_EXTENSIONS
+
+    if name == prompt_name and report["prompt"].get("path"):
+        path = Path(report["prompt"]["path"])
+    elif report.get("images_dir") and name and Path(name).name == name and name not in (".", ".."):
+        path = Path(report["images_dir"]) / name
+    else:
+        return None
+    if path.suffix.lower() not in IMAGE_EXTENSIONS:
+        return None
+    try:
+        real = path.resolve(strict=True)
+    except (OSError, RuntimeError):
+        return None
+    if name != prompt_name and not real.is_relative_to(Path(report["images_dir"]).resolve()):
+        return None  # a link in the images folder that leads elsewhere
+    return real if real.is_file() else None
