@@ -308,3 +308,80 @@ def load_mask(path: Path | str) -> np.ndarray:
     if m is None:
         raise ImageError(f"cannot read mask {path}")
     return m > 127
+
+
+# ---------------------------------------------------------------------------------------------------
+# Point clouds (PLY, through open3d)
+# ---------------------------------------------------------------------------------------------------
+class Open3DUnavailable(ImportError):
+    """open3d cannot be loaded here; the message is one line and says how to fix it."""
+
+
+def import_open3d():
+    """open3d, imported on first use (it is heavy); :class:`Open3DUnavailable` with a one-line, actionable
+    message when it cannot be loaded (typically the system library libusb-1.0 is missing)."""
+    try:
+        import open3d as o3d  # noqa: PLC0415
+    except OSError as e:  # e.g. "libusb-1.0.so.0: cannot open shared object file"
+        if "libusb" in str(e):
+            raise Open3DUnavailable("open3d needs the system library libusb-1.0: install it "
+                              "(Debian/Ubuntu: sudo apt-get install libusb-1.0-0)") from None
+        raise Open3DUnavailable(f"open3d cannot be loaded: {str(e).splitlines()[0]}") from None
+    except ImportError as e:
+        raise Open3DUnavailable(f"open3d is not installed ({e}); pip install open3d") from None
+    return o3d
+
+
+def write_ply(path: Path | str, xyz: np.ndarray, rgb: np.ndarray | None = None) -> None:
+    """Write a point cloud as a binary little-endian PLY: ``x y z`` float (float32), and ``red green blue``
+    uchar when ``rgb`` (N, 3) uint8 is given.  Written by open3d to a temp file in the same folder, then
+    renamed over ``path`` (a reader never sees a half-written file).  Raises :class:`Open3DUnavailable` when
+    open3d cannot be loaded, OSError when the file cannot be written."""
+    import os
+    import uuid
+
+    path = Path(path)
+    xyz = np.ascontiguousarray(np.asarray(xyz, dtype=np.float32).reshape(-1, 3))
+    cols = None if rgb is None else np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8).reshape(-1, 3))
+    if cols is not None and len(cols) != len(xyz):
+        raise ValueError(f"write_ply {path}: {len(xyz)} points but {len(cols)} colours")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}.tmp.ply")  # open3d picks the format by suffix
+    try:
+        if len(xyz) == 0:  # open3d refuses to write an empty cloud: the header alone is the same file
+            props = ["x", "y", "z"] if cols is None else ["x", "y", "z", "red", "green", "blue"]
+            header = ["ply", "format binary_little_endian 1.0", "element vertex 0",
+                      *(f"property {'float' if p in 'xyz' else 'uchar'} {p}" for p in props), "end_header", ""]
+            tmp.write_bytes("\n".join(header).encode("ascii"))
+        else:
+            o3d = import_open3d()
+            pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
+            if cols is not None:
+                pc.point.colors = o3d.core.Tensor(cols)
+            if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False) or not tmp.is_file():
+                raise OSError(f"open3d could not write {path}")
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def read_ply(path: Path | str) -> tuple[np.ndarray, np.ndarray | None]:
+    """Read a PLY point cloud with open3d: ``(xyz (N, 3) float64, rgb (N, 3) uint8 or None without colours)``.
+    Raises FileNotFoundError for a missing file, ValueError for a file open3d cannot read as a point cloud."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such PLY file: {path}")
+    o3d = import_open3d()
+    pc = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in pc.point:
+        raise ValueError(f"{path}: not a PLY point cloud that open3d can read")
+    xyz = pc.point.positions.numpy().astype(np.float64).reshape(-1, 3)
+    if "colors" not in pc.point:
+        return xyz, None
+    cols = pc.point.colors.numpy()
+    if cols.dtype != np.uint8:  # float colours in [0, 1]
+        cols = np.clip(np.round(cols.astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
+    return xyz, cols.reshape(-1, 3)

@@ -13,10 +13,11 @@ from scipy.spatial.transform import Rotation
 from _outputs import (BOX_MAX, BOX_MIN, ViewSpec, fake_gt_scene, gt_pose, look_at, output_from_gt,
                       write_output)
 from popesfm.export import ExportError, MissingImagesError, export_output, load_source, make_frame
-from popesfm.export.common import read_ply, undistort_maps
+from popesfm.export.common import undistort_maps
 from popesfm.export.frames import canonical_axes, diameter, inlier_mask
 from popesfm.export.nerf import (NERFSTUDIO_APPLIED_TRANSFORM, c2w_opengl, cam_from_world_opencv,
                                  ngp_world_transform)
+from popesfm.io import read_ply
 
 MODEL_SCALE = 0.5
 
@@ -337,7 +338,7 @@ def test_ply_removes_a_far_outlier(tmp_path):
     o = write_output(tmp_path / "OUT", tmp_path / "images", views, pts, np.zeros((301, 3), np.uint8))
     n_in = load_source(o).points.shape[0]
     export_output(o, "ply", tmp_path / "p")
-    from popesfm.export.ply import import_open3d
+    from popesfm.io import import_open3d
 
     P = np.asarray(import_open3d().io.read_point_cloud(str(tmp_path / "p" / "points.ply")).points)
     assert len(P) < n_in and np.linalg.norm(P - [0.3, 0.2, 2.5], axis=1).min() > 0.1

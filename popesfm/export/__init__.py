@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ..io import Open3DUnavailable
 from .common import ExportError, MissingImagesError, Source, load_source
 from .frames import FRAMES, ExportFrame, make_frame
 
@@ -110,7 +111,10 @@ def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str 
         dest = to if len(formats) == 1 else to / f
         dest.mkdir(parents=True, exist_ok=True)
         kw = {k: v for k, v in opts.items() if k in FORMAT_OPTIONS[f]}
-        results[f] = _export_one(src, ef, f, dest, kw)
+        try:
+            results[f] = _export_one(src, ef, f, dest, kw)
+        except Open3DUnavailable as e:  # the PLY writer or the outlier removal needs open3d
+            raise ExportError(str(e)) from None
     return results
 
 

@@ -54,13 +54,14 @@ from typing import Any
 
 import numpy as np
 
-from .common import (Source, View, check_image_sizes, check_images, has_distortion, pinhole_K,
+from ..io import write_ply
+from .common import (RegisteredView, Source, check_image_sizes, check_images, has_distortion, pinhole_K,
                      pinhole_params, read_mask, read_rgb, undistort, undistort_maps, write_json,
-                     write_mask_png, write_ply, write_png)
+                     write_mask_png, write_png)
 from .frames import ExportFrame, inlier_mask
 
 
-def image_ids(views: list[View]) -> list[int]:
+def image_ids(views: list[RegisteredView]) -> list[int]:
     """Integer stems when they are all distinct non-negative integers, else 0..N-1 (see module doc)."""
     stems = [Path(v.name).stem for v in views]
     if all(s.isdigit() for s in stems) and len({int(s) for s in stems}) == len(stems):
@@ -90,18 +91,18 @@ class _ImageWriter:
     def __init__(self) -> None:
         self._maps: dict[int, tuple[np.ndarray, np.ndarray] | None] = {}
 
-    def maps(self, v: View):
+    def maps(self, v: RegisteredView):
         cid = int(v.camera.camera_id)
         if cid not in self._maps:
             self._maps[cid] = undistort_maps(v.camera) if has_distortion(v.camera) else None
         return self._maps[cid]
 
-    def image(self, v: View, dst: Path) -> None:
+    def image(self, v: RegisteredView, dst: Path) -> None:
         rgb = read_rgb(v.image_path)
         m = self.maps(v)
         write_png(dst, rgb if m is None else undistort(rgb, m))
 
-    def mask(self, v: View) -> np.ndarray | None:
+    def mask(self, v: RegisteredView) -> np.ndarray | None:
         if v.mask_path is None:
             return None
         mk = read_mask(v.mask_path)

@@ -1,6 +1,6 @@
-"""What every exporter shares: reading ``OUT/``, choosing the views, copying images, masks, PLY writing.
+"""What every exporter shares: reading ``OUT/``, choosing the views, copying images, masks, cameras.
 
-Pose convention: :class:`View` carries the model's ``cam_from_world`` as ``(R, t)``
+Pose convention: :class:`RegisteredView` carries the model's ``cam_from_world`` as ``(R, t)``
 (``X_cam = R @ X_world + t``, OpenCV camera axes), the world being the reconstruction's world frame
 (the prompt camera's frame, see :mod:`popesfm.sfm.state`).  Exporters turn it into their own convention
 through an :class:`popesfm.export.frames.ExportFrame`.
@@ -28,8 +28,9 @@ class MissingImagesError(ExportError, FileNotFoundError):
 
 
 @dataclass
-class View:
-    """One registered image of the model, with everything an exporter needs.
+class RegisteredView:
+    """One registered image of the finished model (camera, pose, files), with everything an exporter needs;
+    not :class:`popesfm.sfm.views.View`, the mapper's record of an input image while it is being processed.
 
     ``R``, ``t``: ``cam_from_world`` of the model (OpenCV axes, model units).
     ``image_path``: the input image on disk (``report["images_dir"] / name``, or the prompt's path).
@@ -58,7 +59,7 @@ class Source:
     out_dir: Path
     rec: Any  # pycolmap.Reconstruction
     report: dict[str, Any]
-    views: list[View]  # every registered image, sorted by name; the prompt flagged
+    views: list[RegisteredView]  # every registered image, sorted by name; the prompt flagged
     points: np.ndarray  # (N, 3) float64, model world
     colors: np.ndarray  # (N, 3) uint8 RGB
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -67,7 +68,7 @@ class Source:
     def prompt_name(self) -> str | None:
         return (self.report.get("prompt") or {}).get("name")
 
-    def select(self, include_prompt: bool = False) -> list[View]:
+    def select(self, include_prompt: bool = False) -> list[RegisteredView]:
         """Registered views to export: the input images, plus the prompt when ``include_prompt``."""
         views = [v for v in self.views if include_prompt or not v.is_prompt]
         if not views:
@@ -97,7 +98,7 @@ def load_source(out_dir: str | os.PathLike) -> Source:
         images_dir = (out_dir / images_dir).resolve()
     prompt = report.get("prompt") or {}
     prompt_name = prompt.get("name")
-    views: list[View] = []
+    views: list[RegisteredView] = []
     for image_id, image in rec.images.items():
         if not image.has_pose:
             continue
@@ -111,9 +112,10 @@ def load_source(out_dir: str | os.PathLike) -> Source:
         else:
             path = images_dir / image.name
         mask = layout.mask_path(image.name)
-        views.append(View(name=image.name, image_id=int(image_id), camera=rec.cameras[image.camera_id],
-                          R=np.array(M[:, :3], dtype=np.float64), t=np.array(M[:, 3], dtype=np.float64),
-                          image_path=path, mask_path=mask if mask.is_file() else None, is_prompt=is_prompt))
+        views.append(RegisteredView(name=image.name, image_id=int(image_id), camera=rec.cameras[image.camera_id],
+                                    R=np.array(M[:, :3], dtype=np.float64), t=np.array(M[:, 3], dtype=np.float64),
+                                    image_path=path, mask_path=mask if mask.is_file() else None,
+                                    is_prompt=is_prompt))
     if not views:
         raise ExportError(f"{out_dir}: the model is empty (no registered image); nothing to export")
     views.sort(key=lambda v: (v.is_prompt is False, v.name))  # prompt first, then by name
@@ -130,7 +132,7 @@ def load_source(out_dir: str | os.PathLike) -> Source:
 # ---------------------------------------------------------------------------------------------------
 # Files
 # ---------------------------------------------------------------------------------------------------
-def check_images(views: list[View]) -> None:
+def check_images(views: list[RegisteredView]) -> None:
     """Raise :class:`MissingImagesError` (one line) when some views' image files do not exist."""
     missing = [v for v in views if not v.image_path.is_file()]
     if missing:
@@ -148,7 +150,7 @@ def image_size(path: Path) -> tuple[int, int]:
         return int(im.width), int(im.height)
 
 
-def check_image_sizes(views: list[View]) -> None:
+def check_image_sizes(views: list[RegisteredView]) -> None:
     """The image files must have the size of their camera (else every exported pose would be wrong)."""
     for v in views:
         w, h = image_size(v.image_path)
@@ -204,42 +206,6 @@ def write_json(path: Path, obj: Any) -> None:
     from popesfm.sfm.state import atomic_write_json
 
     atomic_write_json(Path(path), obj)
-
-
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY with float32 x, y, z and (optionally) uint8 red, green, blue."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    n = len(points)
-    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
-    if colors is not None:
-        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
-    data = np.empty(n, dtype=fields)
-    data["x"], data["y"], data["z"] = points[:, 0], points[:, 1], points[:, 2]
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {n}",
-              "property float x", "property float y", "property float z"]
-    if colors is not None:
-        colors = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
-        data["red"], data["green"], data["blue"] = colors[:, 0], colors[:, 1], colors[:, 2]
-        header += ["property uchar red", "property uchar green", "property uchar blue"]
-    header.append("end_header")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(data.tobytes())
-
-
-def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """Read back a PLY written by :func:`write_ply` (binary little endian, float xyz, optional uchar rgb)."""
-    raw = Path(path).read_bytes()
-    end = raw.index(b"end_header\n") + len(b"end_header\n")
-    header = raw[:end].decode("ascii").splitlines()
-    n = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
-    props = [line.split()[2] for line in header if line.startswith("property")]
-    fields = [(p, "<f4" if p in "xyz" else "u1") for p in props]
-    data = np.frombuffer(raw[end:end + n * np.dtype(fields).itemsize], dtype=fields)
-    pts = np.stack([data["x"], data["y"], data["z"]], axis=1).astype(np.float64)
-    cols = np.stack([data["red"], data["green"], data["blue"]], axis=1) if "red" in props else None
-    return pts, cols
 
 
 # ---------------------------------------------------------------------------------------------------

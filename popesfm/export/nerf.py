@@ -44,8 +44,9 @@ from typing import Any
 
 import numpy as np
 
-from .common import (ExportError, Source, View, check_image_sizes, check_images, place_file, read_mask,
-                     read_rgb, write_json, write_mask_png, write_png, write_ply)
+from ..io import write_ply
+from .common import (ExportError, RegisteredView, Source, check_image_sizes, check_images, place_file, read_mask,
+                     read_rgb, write_json, write_mask_png, write_png)
 from .frames import ExportFrame, inlier_mask
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -218,7 +219,7 @@ def _mask_name(name: str) -> str:
     return name if name.lower().endswith(".png") else name + ".png"
 
 
-def _prepare(src: Source, include_prompt: bool) -> list[View]:
+def _prepare(src: Source, include_prompt: bool) -> list[RegisteredView]:
     views = src.select(include_prompt)
     check_images(views)
     check_image_sizes(views)
@@ -228,7 +229,7 @@ def _prepare(src: Source, include_prompt: bool) -> list[View]:
     return views
 
 
-def _write_masks(views: list[View], to: Path, required: bool) -> bool:
+def _write_masks(views: list[RegisteredView], to: Path, required: bool) -> bool:
     """Write ``to/masks/NAME.png`` for every view (255 = object).  Returns whether masks were written.
 
     When some view has no mask in ``OUT/masks``: raise if ``required``, else write none (nerfstudio needs
@@ -249,7 +250,7 @@ def _write_masks(views: list[View], to: Path, required: bool) -> bool:
     return True
 
 
-def _intrinsics_layout(views: list[View], cam_fn) -> tuple[dict[str, Any], dict[int, dict[str, Any]]]:
+def _intrinsics_layout(views: list[RegisteredView], cam_fn) -> tuple[dict[str, Any], dict[int, dict[str, Any]]]:
     """Shared intrinsics at the top level when all views have the same intrinsics, else per frame.
 
     Cameras are compared by value (model, size, parameters), not by camera id.

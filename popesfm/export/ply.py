@@ -3,10 +3,10 @@
 Steps: the model's 3D points (with their colours) are put in the export frame, cleaned with open3d's
 ``remove_statistical_outlier(nb_neighbors, std_ratio)``, optionally voxel-downsampled
 (``voxel_down_sample(voxel_size)``, ``voxel_size`` in the export frame's units), and written as
-``TO/points.ply`` (binary, float xyz + uchar rgb) by open3d.
+``TO/points.ply`` (binary, float xyz + uchar rgb) by :func:`popesfm.io.write_ply` (open3d).
 
-open3d is imported only here, lazily; when it cannot be imported (typically the system library
-libusb-1.0 is missing) the export fails with a one-line :class:`ExportError` naming the fix.
+open3d is imported lazily (:func:`popesfm.io.import_open3d`); when it cannot be imported (typically the
+system library libusb-1.0 is missing) the export fails with a one-line :class:`ExportError` naming the fix.
 """
 from __future__ import annotations
 
@@ -15,22 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from ..io import import_open3d, write_ply
 from .common import ExportError, Source, write_json
 from .frames import ExportFrame
-
-
-def import_open3d():
-    """Import open3d or raise :class:`ExportError` with a one-line, actionable message."""
-    try:
-        import open3d as o3d  # noqa: PLC0415
-    except OSError as e:  # e.g. "libusb-1.0.so.0: cannot open shared object file"
-        if "libusb" in str(e):
-            raise ExportError("open3d needs the system library libusb-1.0: install it "
-                              "(Debian/Ubuntu: sudo apt-get install libusb-1.0-0)") from None
-        raise ExportError(f"open3d cannot be loaded: {str(e).splitlines()[0]}") from None
-    except ImportError as e:
-        raise ExportError(f"open3d is not installed ({e}); pip install open3d") from None
-    return o3d
 
 
 def clean_cloud(points: np.ndarray, colors: np.ndarray, nb_neighbors: int = 20, std_ratio: float = 2.0,
@@ -61,15 +48,13 @@ def export_ply(src: Source, frame: ExportFrame, to: Path, voxel_size: float | No
     """Write ``to/points.ply`` (cleaned, coloured object cloud in ``frame``) and ``to/export_info.json``."""
     if len(src.points) == 0:
         raise ExportError(f"{src.out_dir}: the model has no 3D points; nothing to write to a PLY")
-    o3d = import_open3d()
     pts, cols = clean_cloud(frame.points(src.points), src.colors, nb_neighbors, std_ratio, voxel_size)
     to.mkdir(parents=True, exist_ok=True)
-    pc = o3d.geometry.PointCloud()
-    pc.points = o3d.utility.Vector3dVector(pts)
-    pc.colors = o3d.utility.Vector3dVector(cols.astype(np.float64) / 255.0)
     path = to / filename
-    if not o3d.io.write_point_cloud(str(path), pc, write_ascii=False):
-        raise ExportError(f"open3d could not write {path}")
+    try:
+        write_ply(path, pts, cols)
+    except OSError as e:  # e.g. "open3d could not write TO/points.ply"
+        raise ExportError(str(e)) from None
     info = {"format": "ply", "file": filename, "points_in": int(len(src.points)), "points_out": int(len(pts)),
             "statistical_outlier_removal": {"nb_neighbors": nb_neighbors, "std_ratio": std_ratio},
             "voxel_size": voxel_size, "frame": frame.to_json()}
