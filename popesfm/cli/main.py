@@ -2,7 +2,8 @@
 
 Each command is a thin layer over the library: parse options, call one entry function, print a summary.
 Errors the user can fix are reported as one line (``popesfm: error: ...``) with a documented exit code
-(see docs/cli.md), never as a traceback.
+(see docs/cli.md), never as a traceback.  Shared pieces: :mod:`popesfm.cli.common`; the synthetic-scene
+commands: :mod:`popesfm.cli.demo`.
 """
 from __future__ import annotations
 
@@ -12,25 +13,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from . import __version__
-
-# Exit codes (documented in docs/cli.md).
-EXIT_OK = 0
-EXIT_FAILURE = 1  # the job ran but failed (e.g. nothing could be registered)
-EXIT_USAGE = 2  # bad arguments / bad input files
-EXIT_MISSING_WEIGHTS = 3
-EXIT_INTERRUPTED = 130
-
-
-class UserError(click.ClickException):
-    """A problem the user can fix: printed as one line, exit code ``EXIT_USAGE`` unless given."""
-
-    def __init__(self, message: str, code: int = EXIT_USAGE):
-        super().__init__(message)
-        self.exit_code = code
-
-    def show(self, file=None) -> None:  # one line, no traceback
-        click.echo(f"popesfm: error: {self.format_message()}", err=True)
+from .. import __version__
+from .common import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_MISSING_WEIGHTS, UserError, apply_cli_overrides,
+                     build_model_config, disk_full, first_line, model_options, print_summary)
+from .demo import demo_cmd, synth_cmd
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -44,54 +30,6 @@ def main() -> None:
       popesfm pose --prompt obj.png --target view.jpg
       popesfm synth /tmp/scene --views 12 --seed 3
     """
-
-
-def model_options(fn):
-    """Shared options that pick the model backends (``--matcher`` etc.) and override any config key."""
-    opts = [
-        click.option("--segmenter", default=None, help="segmenter backend (see `popesfm models`)"),
-        click.option("--matcher", default=None, help="matcher backend (see `popesfm models`)"),
-        click.option("--descriptor", default=None, help="global descriptor backend (see `popesfm models`)"),
-        click.option("--device", default=None, help="auto (default: cuda if available, else cpu), cpu, cuda"),
-        click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
-                     help="explicit weight file for a model, e.g. --weights mobilesam=/w/mobile_sam.pt"),
-        click.option("--allow-download", is_flag=True, help="download missing weights (needs network)"),
-        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-                     help="override any config constant, e.g. --set mapper.num_neighbors=8"),
-    ]
-    for o in reversed(opts):
-        fn = o(fn)
-    return fn
-
-
-def build_model_config(model_cfg, segmenter=None, matcher=None, descriptor=None, device=None, weights=(),
-                       allow_download=False, **_ignored):
-    """Apply the shared model options to a :class:`popesfm.config.ModelConfig` (in place) and return it."""
-    from .models import weights as W
-
-    for name, val in (("segmenter", segmenter), ("matcher", matcher), ("descriptor", descriptor),
-                      ("device", device)):
-        if val:
-            setattr(model_cfg, name, val)
-    paths = {}
-    for item in weights:
-        if "=" not in item:
-            raise UserError(f"--weights expects NAME=PATH, got {item!r}")
-        k, v = item.split("=", 1)
-        paths[k] = v
-    model_cfg.weights.update(paths)
-    model_cfg.allow_download = bool(allow_download or model_cfg.allow_download)
-    W.set_explicit(model_cfg.weights)
-    return model_cfg
-
-
-def apply_cli_overrides(cfg, overrides):
-    from .config import apply_overrides
-
-    try:
-        return apply_overrides(cfg, list(overrides or ()))
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
 
 
 def _sigterm(signum, frame):  # SIGTERM ends a run like Ctrl-C: checkpoints stay valid, --resume continues
@@ -153,7 +91,7 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
     except Exception as exc:  # a bug, not bad input: one line here, the traceback on request (and in OUT/log.txt)
         if os.environ.get("POPESFM_DEBUG"):
             raise
-        click.echo(f"popesfm: error: unexpected {type(exc).__name__}: {_first_line(exc)} (a run writes the "
+        click.echo(f"popesfm: error: unexpected {type(exc).__name__}: {first_line(exc)} (a run writes the "
                    f"traceback to OUT/log.txt; POPESFM_DEBUG=1 prints it)", err=True)
         sys.exit(EXIT_FAILURE)
     sys.exit(rv if isinstance(rv, int) else 0)
@@ -162,6 +100,8 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
 # ---------------------------------------------------------------------------------------------------
 # Commands are registered below, one block each. Keep each block small: parse, call the library, print.
 # ---------------------------------------------------------------------------------------------------
+main.add_command(demo_cmd)
+main.add_command(synth_cmd)
 
 
 # --- reconstruct ------------------------------------------------------------------------------------
@@ -195,10 +135,10 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     Writes OUT/sparse/0 (pycolmap model, prompt camera = world frame), OUT/report.json (per-view status
     and reasons), OUT/masks/, OUT/points.ply. Interrupted runs continue with --resume.
     """
-    from .models.weights import MissingWeightsError
-    from .progress import ProgressObserver
-    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
-    from .sfm.observer import CompositeObserver
+    from ..models.weights import MissingWeightsError
+    from ..progress import ProgressObserver
+    from ..sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
+    from ..sfm.observer import CompositeObserver
 
     if resume and overwrite:
         raise UserError("--resume and --overwrite exclude each other")
@@ -211,7 +151,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     apply_cli_overrides(cfg, overrides)
     for name, val in (("--intrinsics", intrinsics), ("--prompt-intrinsics", prompt_intrinsics)):
         if val:
-            from .io import parse_intrinsics
+            from ..io import parse_intrinsics
 
             try:
                 parse_intrinsics(val)
@@ -219,7 +159,7 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
                 raise UserError(f"{name}: {exc}") from None
     live = None
     if viewer:
-        from .viewer import LiveViewer
+        from ..viewer import LiveViewer
 
         live = LiveViewer(host=host, port=port)
     observer = CompositeObserver(ProgressObserver(enabled=not quiet), live)
@@ -233,17 +173,17 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     except (FileNotFoundError, NotADirectoryError, PermissionError, ValueError) as exc:
         raise UserError(str(exc)) from None
     except (OSError, RuntimeError) as exc:
-        if _disk_full(exc, out):
-            raise UserError(f"disk full while writing {out} ({_first_line(exc)}); the previous checkpoint is "
+        if disk_full(exc, out):
+            raise UserError(f"disk full while writing {out} ({first_line(exc)}); the previous checkpoint is "
                             f"intact: free some space and run again with --resume", code=EXIT_FAILURE) from None
         if isinstance(exc, OSError) and exc.filename:  # e.g. an unwritable --out
             raise UserError(f"cannot write {exc.filename}: {exc.strerror or exc}", code=EXIT_FAILURE) from None
         raise
-    _print_summary(result.report, out)
+    print_summary(result.report, out)
     if export_formats:
-        from .export import export_output
+        from ..export import export_output
 
-        from .export import ExportError
+        from ..export import ExportError
 
         for fmt in [f.strip() for f in export_formats.split(",") if f.strip()]:
             dest = Path(out) / "export" / fmt
@@ -263,141 +203,6 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         sys.exit(EXIT_FAILURE)
 
 
-def _disk_full(exc: BaseException, out=None) -> bool:
-    """A write failed because the disk (or the quota, or the file size limit) is full."""
-    import errno
-    import os
-
-    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
-        return True
-    msg = str(exc).lower()  # SQLite (the COLMAP database) and C++ writers say it in words
-    if "disk is full" in msg or "no space left" in msg:
-        return True
-    try:  # pycolmap's "No registered database factory succeeded" hides SQLite's reason: look at the disk
-        st = os.statvfs(out)
-        return st.f_bavail * st.f_frsize < (1 << 20)
-    except (OSError, TypeError):
-        return False
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
-
-
-def _finished(out: Path) -> bool:
-    """Whether ``out`` holds a finished reconstruction (its report says so)."""
-    import json
-
-    try:
-        return bool(json.loads((Path(out) / "report.json").read_text()).get("finished"))
-    except (OSError, ValueError, AttributeError):
-        return False
-
-
-def _print_summary(report: dict, out) -> None:
-    t = report.get("totals", {})
-    click.echo(f"registered {t.get('registered', 0)}/{t.get('views', 0)} views + prompt, "
-               f"{t.get('points', 0)} points, mean track length {t.get('mean_track_length', 0):.2f}, "
-               f"mean reprojection error {t.get('mean_reprojection_error', 0):.2f} px, {t.get('seconds', 0):.1f} s")
-    failed = [v for v in report.get("views", []) if v.get("status") != "registered"]
-    for v in failed[:20]:
-        click.echo(f"  {v['name']}: {v.get('status')}: {v.get('reason', '')}")
-    if len(failed) > 20:
-        click.echo(f"  ... {len(failed) - 20} more in {Path(out) / 'report.json'}")
-    click.echo(f"output: {out}")
-
-
-# --- demo -------------------------------------------------------------------------------------------
-@main.command("demo")
-@click.option("--out", "out", default="demo_out", show_default=True, type=click.Path(path_type=str))
-@click.option("--views", default=12, show_default=True, type=int, help="views of the synthetic scene")
-@click.option("--seed", default=0, show_default=True, type=int)
-@click.option("--viewer", is_flag=True, help="watch it in the browser")
-@click.option("--port", default=8080, show_default=True, type=int)
-@model_options
-def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
-    """Run the whole pipeline on the embedded default: a synthetic cluttered scene with exact ground truth.
-
-    Generates OUT/scene (images, prompt.png, gt.json), reconstructs it into OUT/recon with the default
-    offline models (the detector finds the object; the cameras' intrinsics are known, as for a calibrated
-    camera), then prints the accuracy against the ground truth. Reruns reuse what is already computed.
-    """
-    import json
-
-    from .eval.reconstruction import evaluate_poses, poses_of
-    from .models.weights import MissingWeightsError
-    from .progress import ProgressObserver
-    from .sfm.mapper import ReconstructConfig, ReconstructError, reconstruct
-    from .sfm.observer import CompositeObserver
-    from .synthetic import SceneConfig, generate_scene, load_gt
-
-    root = Path(out)
-    scene = root / "scene"
-    if not (scene / "gt.json").is_file():
-        click.echo(f"generating a synthetic scene with {views} views in {scene}")
-        generate_scene(scene, SceneConfig(views=views, seed=seed))
-    gt = load_gt(scene)
-    K = np.asarray(gt["images"][0]["K"], float)
-    pK = np.asarray(gt["prompt"]["K"], float)
-    fmt = lambda K: f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"  # noqa: E731
-    cfg = ReconstructConfig()
-    build_model_config(cfg.models, **model_kw)
-    apply_cli_overrides(cfg, overrides)
-    recon = root / "recon"
-    live = None
-    resume = recon.is_dir() and any(recon.iterdir())  # continue (or reuse) what an earlier demo left
-    if resume:
-        from .sfm.outdir import MARKER, is_output_folder
-
-        if not is_output_folder(recon):
-            raise UserError(f"{recon} is not a popesfm output folder (no {MARKER} marker: made by an older popesfm, "
-                            f"or not by popesfm): delete it to run the demo again")
-    overwrite = False
-    if resume and not _finished(recon):
-        from .sfm.mapper import cache_settings, resume_refusal
-        from .sfm.state import OutputLayout
-
-        why = resume_refusal(OutputLayout(recon), cache_settings(cfg, None, fmt(K), fmt(pK)))
-        if why:  # an interrupted demo with other options: start its reconstruction again
-            click.echo(f"{why}: reconstructing again")
-            resume, overwrite = False, True
-    if _finished(recon):
-        click.echo(f"reusing the finished reconstruction in {recon} (delete it to run again)")
-        from .sfm.state import load_output
-
-        try:
-            rec, report = load_output(recon)
-        except (FileNotFoundError, ValueError) as exc:  # e.g. sparse/ deleted by hand
-            raise UserError(f"{_first_line(exc)}; delete {recon} to reconstruct it again") from None
-    else:
-        if viewer:
-            from .viewer import LiveViewer
-
-            live = LiveViewer(port=port)
-        try:
-            res = reconstruct(scene / "images", scene / "prompt.png", recon, cfg, intrinsics=fmt(K),
-                              prompt_intrinsics=fmt(pK), resume=resume, overwrite=overwrite,
-                              observer=CompositeObserver(ProgressObserver(), live))
-        except ReconstructError as exc:
-            raise UserError(str(exc), code=exc.code) from None
-        except MissingWeightsError as exc:
-            raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
-        rec, report = res.reconstruction, res.report
-    _print_summary(report, recon)
-    gt_poses = {im["name"]: (np.asarray(im["cam_from_object"]["R"]), np.asarray(im["cam_from_object"]["t"]))
-                for im in gt["images"]}
-    ev = evaluate_poses(poses_of(rec), gt_poses)
-    click.echo("accuracy against the ground truth (gauge-free):")
-    click.echo(f"  registered {ev['registered']}/{ev['views']}, RRA@5 {ev['RRA@5']:.3f}, RRA@15 {ev['RRA@15']:.3f}, "
-               f"RTA@5 {ev['RTA@5']:.3f}, mAA@30 {ev['mAA@30']:.3f}")
-    if "rot_err_aligned_median" in ev:
-        click.echo(f"  rotation error after alignment: median {ev['rot_err_aligned_median']:.2f} deg, "
-                   f"max {ev['rot_err_aligned_max']:.2f} deg; ATE {100 * ev['ATE_rel']:.2f} % of the camera distance")
-    if live is not None:
-        live.wait_forever()
-
-
 # --- view -------------------------------------------------------------------------------------------
 @main.command("view")
 @click.argument("out", type=click.Path(path_type=str))
@@ -414,8 +219,8 @@ def view_cmd(out, host, port, poll):
     list from report.json; click a view to fly there. An unfinished folder is re-read as it grows.
     Serves until Ctrl-C.
     """
-    from .sfm.state import OutputLayout
-    from .viewer import ViewerConfig, view_output
+    from ..sfm.state import OutputLayout
+    from ..viewer import ViewerConfig, view_output
 
     if not OutputLayout(Path(out)).report.is_file():
         raise UserError(f"{out} is not a popesfm output folder (no report.json)")
@@ -432,66 +237,6 @@ def view_cmd(out, host, port, poll):
         raise UserError(f"cannot serve on {host}:{port}: {exc.strerror or exc}") from None
     click.echo(f"serving {out} at {viewer.url} (Ctrl-C to stop)")
     viewer.wait_forever()
-
-
-# --- synth (popesfm/synthetic.py) -------------------------------------------------------------------
-@main.command("synth")
-@click.argument("out", type=click.Path(path_type=str))
-@click.option("--views", default=12, show_default=True, type=click.IntRange(1, 999), help="number of image views")
-@click.option("--seed", default=0, show_default=True, type=int, help="random seed (same seed: same files)")
-@click.option("--width", default=640, show_default=True, type=click.IntRange(64, 4096), help="image width (px)")
-@click.option("--height", default=480, show_default=True, type=click.IntRange(48, 4096), help="image height (px)")
-@click.option("--distractors", default=4, show_default=True, type=click.IntRange(0, 8),
-              help="clutter objects around the target")
-@click.option("--elevation", default="15,60", show_default=True, metavar="MIN,MAX",
-              help="camera elevation range above the ground, degrees")
-@click.option("--radius", default=4.0, show_default=True, type=click.FloatRange(min=1.5, max=50.0),
-              help="camera distance from the target (object units; the target is about 1 unit long)")
-@click.option("--overwrite", is_flag=True, help="write into an existing non-empty OUT (replaces the scene files)")
-def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, overwrite):
-    """Render a synthetic scene with exact ground truth into OUT.
-
-    One textured target box on a textured ground plane with distractor objects (partial occlusions),
-    seen by --views cameras on a hemisphere around it. Writes OUT/images/000.png..., OUT/prompt.png (a tight
-    crop of the target from an extra view), OUT/gt_masks/ (visible target masks) and OUT/gt.json (per view
-    K and cam_from_object pose in the target's frame, boxes, the target's 3-D box). See popesfm/synthetic.py.
-    """
-    import time
-
-    from .synthetic import SceneConfig, generate_scene
-
-    try:
-        lo, hi = (float(v) for v in elevation.split(","))
-    except ValueError:
-        raise UserError(f"--elevation {elevation!r}: expected MIN,MAX in degrees, e.g. 15,60") from None
-    if not 0 < lo <= hi < 90:
-        raise UserError(f"--elevation {elevation}: need 0 < MIN <= MAX < 90 (degrees)")
-    path = Path(out)
-    if path.exists() and not path.is_dir():
-        raise UserError(f"{out} exists and is not a folder")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise UserError(f"{out} exists and is not empty (use --overwrite to replace the scene files)")
-    try:
-        cfg = SceneConfig(views=views, seed=seed, width=width, height=height, n_distractors=distractors,
-                          elevation_deg=(lo, hi), radius=radius)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
-    t0 = time.perf_counter()
-    try:
-        gt = generate_scene(path, cfg, overwrite=overwrite)
-    except RuntimeError as exc:  # no view satisfies the visibility constraints
-        raise UserError(str(exc)) from None
-    dt = time.perf_counter() - t0
-    vis = np.array([im["visible_fraction"] for im in gt["images"]])
-    size = gt["object"]["size"]
-    p = gt["prompt"]
-    click.echo(f"wrote {views} views ({width}x{height}) and prompt.png ({p['width']}x{p['height']}) to {out} "
-               f"in {dt:.1f} s")
-    click.echo(f"  target: box {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} object units, "
-               f"{len(gt['distractors'])} distractors")
-    click.echo(f"  visible fraction of the target: min {vis.min():.2f}, median {np.median(vis):.2f}; "
-               f"{int((vis < 0.98).sum())} views partially occluded")
-    click.echo(f"  ground truth: {path / 'gt.json'} (K, cam_from_object poses, boxes), masks in {path / 'gt_masks'}")
 
 
 # --- export -----------------------------------------------------------------------------------------
@@ -526,7 +271,7 @@ def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, co
     cam_from_world moved into the chosen frame; the frame, units and scale are recorded in
     export_info.json next to the exported files.
     """
-    from .export import FORMAT_OPTIONS, ExportError, export_output, parse_formats
+    from ..export import FORMAT_OPTIONS, ExportError, export_output, parse_formats
 
     try:
         fmts = parse_formats(formats)
@@ -561,9 +306,9 @@ def models_cmd(as_json, weights):
     """List every model backend, whether its weights are available here, and from where."""
     import json
 
-    from .config import ModelConfig
+    from ..config import ModelConfig
 
-    from .models.catalog import backend_rows
+    from ..models.catalog import backend_rows
 
     build_model_config(ModelConfig(), weights=weights)
     rows, notes = backend_rows()
@@ -594,10 +339,10 @@ def models_cmd(as_json, weights):
 
 # --- pose / pose-batch (popesfm/pose.py) ------------------------------------------------------------
 def _pose_config(model_kw, overrides, object_size=None):
-    from .pose import PoseConfig
+    from ..pose import PoseConfig
 
-    from .models.catalog import check_models
-    from .models.weights import MissingWeightsError
+    from ..models.catalog import check_models
+    from ..models.weights import MissingWeightsError
 
     cfg = PoseConfig()
     build_model_config(cfg.models, **model_kw)
@@ -616,7 +361,7 @@ def _pose_config(model_kw, overrides, object_size=None):
 def _parse_K_option(text, name):
     if not text:
         return None
-    from .io import parse_intrinsics
+    from ..io import parse_intrinsics
 
     try:
         return parse_intrinsics(text).K
@@ -647,9 +392,9 @@ def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_
     """
     import json
 
-    from .io import ImageError, load_image, load_mask
-    from .models.weights import MissingWeightsError
-    from .pose import default_K, estimate_pose, load_models, save_visualisation
+    from ..io import ImageError, load_image, load_mask
+    from ..models.weights import MissingWeightsError
+    from ..pose import default_K, estimate_pose, load_models, save_visualisation
 
     cfg = _pose_config(model_kw, overrides, object_size)
     Kp = _parse_K_option(prompt_k, "--prompt-K")
@@ -710,8 +455,8 @@ def pose_batch_cmd(pairs, out, quiet, overrides, **model_kw):
 
     A pair that fails is a result with status "failed" and its reason; the batch never stops on one pair.
     """
-    from .models.weights import MissingWeightsError
-    from .pose import load_models, read_pairs, run_pairs_file
+    from ..models.weights import MissingWeightsError
+    from ..pose import load_models, read_pairs, run_pairs_file
 
     cfg = _pose_config(model_kw, overrides)
     try:
