@@ -139,15 +139,15 @@ def part1(args) -> list[str]:
     from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
     import pycolmap
 
-    t_fast, t_copy, t_walk = [], [], []
+    t_copy, t_read, t_walk = [], [], []
     for _ in range(5):
         t = time.perf_counter()
         camera_views_from_reconstruction(rec)
-        points_from_reconstruction(rec, with_attributes=False)
-        t_fast.append(time.perf_counter() - t)
-        t = time.perf_counter()
         cp = pycolmap.Reconstruction(rec)
         t_copy.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        points_from_reconstruction(cp, with_attributes=False)
+        t_read.append(time.perf_counter() - t)
         t = time.perf_counter()
         points_from_reconstruction(cp, with_attributes=True)
         t_walk.append(time.perf_counter() - t)
@@ -162,8 +162,8 @@ def part1(args) -> list[str]:
         "|---|---|---|---|---|---|---|",
         *rows,
         "",
-        f"One model copy in the mapper thread: cameras + the points read through pycolmap {ms(t_fast)} ms (default); "
-        f"C++ model copy {ms(t_copy)} ms (filters on), then walked in the viewer thread in {ms(t_walk)} ms.",
+        f"One model copy in the mapper thread: cameras + C++ model copy {ms(t_copy)} ms; its points read in the "
+        f"viewer thread in {ms(t_read)} ms (xyz, colour), {ms(t_walk)} ms with the attributes (filters on).",
     ]
     return head
 

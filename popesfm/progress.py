@@ -16,8 +16,8 @@ class ProgressObserver:
     def __init__(self, enabled: bool = True):
         self.enabled = enabled
         self.total = 0
-        self._progress = None
-        self._task = None
+        self._progress: Any = None  # rich.progress.Progress while a TTY shows the bar
+        self._task: Any = None
         self._last_plain = ""
 
     def on_start(self, view_names: list[str], prompt_name: str) -> None:

@@ -19,7 +19,7 @@ class UserError(click.ClickException):
 
     def __init__(self, message: str, code: int = EXIT_USAGE):
         super().__init__(message)
-        self.exit_code = code
+        self.exit_code = code  # type: ignore[misc]  # click declares it on the class
 
     def show(self, file=None) -> None:  # one line, no traceback
         click.echo(f"popesfm: error: {self.format_message()}", err=True)

@@ -196,7 +196,7 @@ def ngp_world_transform(c2ws_gl: list[np.ndarray]) -> tuple[float, np.ndarray, n
     mats = [np.asarray(T, float) for T in c2ws_gl]
     up = np.sum([Rw @ T[:3, 1] for T in mats], axis=0)
     if np.linalg.norm(up) > 0:
-        Rw = _rotation_between(up, [0.0, 0.0, 1.0]) @ Rw
+        Rw = _rotation_between(up, np.array([0.0, 0.0, 1.0])) @ Rw
     origins = [Rw @ T[:3, 3] for T in mats]
     dirs = [Rw @ T[:3, 2] for T in mats]
     totp, totw = np.zeros(3), 0.0

@@ -6,10 +6,10 @@ the point cloud, the registered cameras (frustums with thumbnails, the prompt ca
 being processed with its retrieved mask, and the progress.
 
 Cost to the mapper.  Observer calls return in well under a millisecond, except the throttled ones that copy
-the model: ``on_update`` copies only what the viewer needs (camera poses, and the points' xyz / colour read
-through pycolmap's Python API; or a C++ copy of the model while a track-length / error filter is on) and
-only when the last copy is older than the update interval (default 0.5 s; it grows so that copying plus the
-viewer thread's conversion never take more than ``max_overhead_fraction`` of the wall time).  Calls in
+the model: ``on_update`` takes the camera poses and a C++ copy of the model (:class:`~.scene.ModelCopy`),
+whose points the viewer's thread then reads, and only when the last copy is older than the update interval
+(default 0.5 s; it grows so that copying plus the viewer thread's conversion never take more than
+``max_overhead_fraction`` of the wall time).  Calls in
 between only keep a reference; the newest state is copied at the next observer call after the interval, and
 at ``on_finish``.  Everything else (filtering, thumbnails, mask overlays, sending to browsers) happens in the
 viewer's thread.  No browser attached costs nothing more: viser only keeps the scene state for clients that
@@ -110,10 +110,12 @@ class LiveViewer(ReconstructionObserver):
         self._prompt_name: str | None = None
         self._current: _Stage | None = None
         self._frustums: dict[str, Any] = {}
+        self._frustum_keys: dict[str, tuple] = {}  # (colour, has thumbnail, visible) each frustum was drawn with
+        self._frustum_poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # (R_world_cam, centre) drawn
         self._camera_by_name: dict[str, CameraView] = {}
         self._thumbs: dict[str, np.ndarray | None] = {}
         self._view_buttons: dict[str, Any] = {}
-        self._points_handle = None
+        self._points_handle: Any = None
         self._scale: dict[str, float] | None = None  # radius, frustum scale, point size
         self._framed = False
         self.version = 0  # bumped every time the scene is redrawn (tests / benchmarks)
@@ -440,7 +442,7 @@ class LiveViewer(ReconstructionObserver):
             return
         up, pos = initial_camera(self._snapshot.cameras, self._prompt_name, self._scale)
         centre = self._scale["centre"]
-        self.server.scene.set_up_direction(tuple(float(v) for v in up))
+        self.server.scene.set_up_direction((float(up[0]), float(up[1]), float(up[2])))
         ic = self.server.initial_camera
         ic.up = up
         ic.position = pos
@@ -498,23 +500,25 @@ class LiveViewer(ReconstructionObserver):
             image = self._thumbnail(cam.name) if thumbs else None
             h = self._frustums.get(cam.name)
             key = (color, image is not None, show)
-            if h is None or getattr(h, "_popesfm_key", None) != key:
+            if h is None or self._frustum_keys.get(cam.name) != key:
                 h = self.server.scene.add_camera_frustum(
                     f"/cameras/{safe_name(cam.name)}", fov=float(cam.fov_y), aspect=float(cam.aspect),
                     scale=float(self._scale["frustum"]), thickness=2.0 if color != CAMERA_COLOR else 1.5,
                     thickness_units="screen", color=color, image=image, format="jpeg", jpeg_quality=80,
                     wxyz=cam.wxyz, position=cam.center, visible=show)
-                h._popesfm_key = key
+                self._frustum_keys[cam.name] = key
                 h.on_click(lambda event, n=cam.name: self._on_view_clicked(n, event.client))
                 self._frustums[cam.name] = h
-            elif not (np.array_equal(h._popesfm_pose[0], cam.R_world_cam)
-                      and np.array_equal(h._popesfm_pose[1], cam.center)):
+            elif not (np.array_equal(self._frustum_poses[cam.name][0], cam.R_world_cam)
+                      and np.array_equal(self._frustum_poses[cam.name][1], cam.center)):
                 h.wxyz = cam.wxyz
                 h.position = cam.center
-            h._popesfm_pose = (cam.R_world_cam, cam.center)
+            self._frustum_poses[cam.name] = (cam.R_world_cam, cam.center)
         for name in list(self._frustums):
             if name not in seen:
                 self._frustums.pop(name).remove()
+                self._frustum_keys.pop(name, None)
+                self._frustum_poses.pop(name, None)
                 self._camera_by_name.pop(name, None)
 
     def _draw_current(self, stage: _Stage) -> None:

@@ -110,9 +110,9 @@ def points_from_reconstruction(rec: Any, with_attributes: bool = True) -> dict[s
     """The 3-D points of ``rec`` as arrays: ``xyz`` (N, 3) float32, ``rgb`` (N, 3) uint8 and, with
     ``with_attributes``, ``track_length`` (N,) int32 and ``error`` (N,) float32 (mean reprojection error, px).
 
-    Read through pycolmap's Python API, one point at a time (pycolmap has no bulk accessor); the cost
-    grows with the number of points (measured in pipelines/bench_viewer.py), which the live viewer's
-    update interval takes into account.
+    Read through pycolmap's Python API, one point at a time (pycolmap has no bulk accessor): 4-5 µs a point,
+    6-8 µs with the attributes (pipelines/bench_viewer.py, 50k points); the live viewer does it in its own
+    thread, on a copy of the model (:class:`ModelCopy`).
     """
     n = rec.num_points3D()
     xyz = np.empty((n, 3), np.float32)
@@ -141,31 +141,25 @@ def snapshot_from_reconstruction(rec: Any, with_attributes: bool = True) -> Scen
 
 @dataclass
 class ModelCopy:
-    """What the live viewer copies of the mapper's model in the mapper's thread (cheap), turned into a
-    :class:`SceneSnapshot` in the viewer's thread by :meth:`to_snapshot` (the expensive part, when filtering)."""
+    """What the live viewer copies of the mapper's model in the mapper's thread: the camera poses and a C++
+    copy of the model (``pycolmap.Reconstruction(rec)``, about as fast as pycolmap's own PLY export); its
+    points are read in the viewer's thread by :meth:`to_snapshot` (the slow part, in Python)."""
 
     cameras: list[CameraView]
     report: dict
-    points: dict[str, np.ndarray] | None = None  # without attributes: xyz / rgb
-    rec_copy: Any = None  # with attributes: a C++ copy of the model, walked in the viewer thread
+    rec_copy: Any
+    with_attributes: bool = False  # also read track lengths and errors (for the filters)
 
     @classmethod
     def of(cls, rec: Any, report: dict | None, with_attributes: bool) -> ModelCopy:
-        cap = cls(cameras=camera_views_from_reconstruction(rec), report=digest_report(report))
-        if with_attributes:
-            import pycolmap
+        import pycolmap
 
-            cap.rec_copy = pycolmap.Reconstruction(rec)
-        else:
-            cap.points = points_from_reconstruction(rec, with_attributes=False)
-        return cap
+        return cls(cameras=camera_views_from_reconstruction(rec), report=digest_report(report),
+                   rec_copy=pycolmap.Reconstruction(rec), with_attributes=with_attributes)
 
     def to_snapshot(self) -> SceneSnapshot:
-        if self.rec_copy is not None:
-            pts = points_from_reconstruction(self.rec_copy, with_attributes=True)
-            self.rec_copy = None
-        else:
-            pts = self.points or {}
+        pts = points_from_reconstruction(self.rec_copy, with_attributes=self.with_attributes)
+        self.rec_copy = None  # the copy is read once; free it now
         return SceneSnapshot(xyz=pts["xyz"], rgb=pts["rgb"], cameras=self.cameras,
                              track_length=pts.get("track_length"), error=pts.get("error"))
 

@@ -18,7 +18,7 @@ def _output_signature(out_dir: Path) -> tuple:
     from ..sfm.state import OutputLayout
 
     lay = OutputLayout(out_dir)
-    sig = []
+    sig: list[tuple[int, int] | None] = []
     for p in (lay.report, lay.sparse / "points3D.bin", lay.sparse / "images.bin"):
         try:
             st = p.stat()
