@@ -60,3 +60,23 @@ class ProgressObserver:
                                   description="done")
             self._progress.stop()
             self._progress = None
+
+
+class CountBar:
+    """A rich bar on stderr counting ``total`` steps (e.g. ``popesfm pose-batch``'s pairs), cleared when closed;
+    :meth:`update` and :meth:`close` as tqdm's, so a loop that counts with it reads the same."""
+
+    def __init__(self, total: int, description: str, unit: str = ""):
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = [TextColumn(description), BarColumn(), MofNCompleteColumn(), TextColumn(unit), TimeElapsedColumn()]
+        self._progress: Any = Progress(*columns, console=Console(stderr=True), transient=True)
+        self._task = self._progress.add_task(description, total=total)
+        self._progress.start()
+
+    def update(self, n: int = 1) -> None:
+        self._progress.advance(self._task, n)
+
+    def close(self) -> None:
+        self._progress.stop()
