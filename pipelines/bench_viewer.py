@@ -113,7 +113,8 @@ def simulate(observer, rec, steps: int, work_ms: float, n_views: int) -> dict:
 
 
 def part1(args) -> list[str]:
-    from popesfm.viewer import LiveViewer, ReconstructionObserver, ViewerConfig
+    from popesfm.sfm.observer import ReconstructionObserver
+    from popesfm.viewer import LiveViewer, ViewerConfig
 
     print(f"building a model with {args.points} points x {args.views} views ...", flush=True)
     rec = build_model(args.views, args.points)
@@ -146,15 +147,15 @@ def part1(args) -> list[str]:
 
     from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
 
-    t_fast, t_copy, t_walk = [], [], []
+    t_copy, t_read, t_walk = [], [], []
     for _ in range(5):
         t = time.perf_counter()
         camera_views_from_reconstruction(rec)
-        points_from_reconstruction(rec, with_attributes=False)
-        t_fast.append(time.perf_counter() - t)
-        t = time.perf_counter()
         cp = pycolmap.Reconstruction(rec)
         t_copy.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        points_from_reconstruction(cp, with_attributes=False)
+        t_read.append(time.perf_counter() - t)
         t = time.perf_counter()
         points_from_reconstruction(cp, with_attributes=True)
         t_walk.append(time.perf_counter() - t)
@@ -169,14 +170,14 @@ def part1(args) -> list[str]:
         "|---|---|---|---|---|---|---|",
         *rows,
         "",
-        f"One model copy in the mapper thread: cameras + C++ PLY export of the points {ms(t_fast)} ms (default); "
-        f"C++ model copy {ms(t_copy)} ms (filters on), then walked in the viewer thread in {ms(t_walk)} ms.",
+        f"One model copy in the mapper thread: cameras + C++ model copy {ms(t_copy)} ms; its points read in the "
+        f"viewer thread in {ms(t_read)} ms (xyz, colour), {ms(t_walk)} ms with the attributes (filters on).",
     ]
     return head
 
 
 def part2(args) -> list[str]:
-    from popesfm.progress import CompositeObserver
+    from popesfm.sfm.observer import CompositeObserver
     from popesfm.sfm.mapper import ReconstructConfig, reconstruct
     from popesfm.synthetic import SceneConfig, generate_scene, load_gt
     from popesfm.viewer import LiveViewer
