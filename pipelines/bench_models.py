@@ -186,7 +186,7 @@ def epipolar_errors(m, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndar
 # ----------------------------------------------------------------------------------------------------
 def bench_matchers(args) -> str:
     from popesfm.config import ModelConfig
-    from popesfm.models import match as M
+    from popesfm.models import matchers as M
     from popesfm.models.weights import MissingWeightsError
     from popesfm.types import Matches
 

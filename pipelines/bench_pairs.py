@@ -63,7 +63,7 @@ def main() -> None:
     from popesfm.eval.metrics import relative_pose
     from popesfm.geometry.twoview import relative_pose as estimate_relative_pose
     from popesfm.geometry.twoview import rotation_angle_deg, sampson_error
-    from popesfm.models.match import build_matcher
+    from popesfm.models.matchers import build_matcher
     from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views
     from popesfm.sfm.views import View

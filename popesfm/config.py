@@ -19,7 +19,7 @@ class ModelConfig:
     segmenter: str = "mobilesam"
     matcher: str = "lightglue-aliked"  # chosen by pipelines/bench_models.py (docs/benchmarks.md)
     descriptor: str = "color"
-    # matcher keypoint budget per image (None = the backend's default, see popesfm.models.match.BACKENDS);
+    # matcher keypoint budget per image (None = the backend's default, see popesfm.models.matchers.BACKENDS);
     # spent inside the object mask where one is given
     max_keypoints: int | None = None
     # side of the square canvas MobileSAM's image encoder runs on (popesfm.models.segment.SegmenterParams)

@@ -39,7 +39,7 @@ carry their intrinsics (``Crop.K``), so the matches of the chosen crop give the 
 (a crop does not change the camera's pose).
 
 ``criterion`` and ``sigma`` per matcher (:data:`CRITERION`, :data:`SIGMA`): each backend's confidence has
-its own scale (see :mod:`popesfm.models.match`).  LoFTR's fraction at 0.9 is the paper's; for XFeat* (the
+its own scale (see :mod:`popesfm.models.matchers`).  LoFTR's fraction at 0.9 is the paper's; for XFeat* (the
 default) the fraction was not discriminative and the re-rank counts geometrically verified matches
 (``criterion="inliers"``: fundamental-matrix inliers), see the comment at :data:`CRITERION` and
 docs/benchmarks.md; the other backends keep the paper's fraction with sigma 0.8 (sift 0.3), not calibrated.
@@ -335,7 +335,7 @@ def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarra
 
 def _f_inliers(m: Matches, error_px: float) -> int:
     """Matches consistent with one fundamental matrix (MAGSAC++, seeded); 0 for fewer than 8 matches."""
-    from .geometry.twoview import fundamental_inliers
+    from .models.verify import fundamental_inliers
 
     return fundamental_inliers(m.kpts0, m.kpts1, error_px)
 
@@ -449,7 +449,7 @@ class Detector:
     def _guide_matcher(self):
         """The pose matcher, but accepting small images as they are (the shrunk prompt is not upscaled)."""
         if getattr(self, "_gm", None) is None:
-            from .models.match import build_matcher
+            from .models.matchers import build_matcher
 
             mm = self.models.matcher
             name = getattr(mm, "name", None)

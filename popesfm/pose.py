@@ -96,7 +96,7 @@ class Models:
     @property
     def matcher(self) -> Any:
         if self._matcher is None:
-            from .models.match import build_matcher
+            from .models.matchers import build_matcher
 
             self._matcher = build_matcher(self.config.matcher, self.config)
         return self._matcher

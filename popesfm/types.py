@@ -39,7 +39,7 @@ class Matches:
 
     ``kpts0`` / ``kpts1`` are (N, 2) float64 in each image's own pixel coordinates (COLMAP convention,
     see the module docstring).  ``confidence`` is (N,) in [0, 1]; its meaning is documented per backend
-    (see :mod:`popesfm.models.match`).
+    (see :mod:`popesfm.models.matchers`).
     """
 
     kpts0: np.ndarray

@@ -37,7 +37,8 @@ def _textured(h, w, seed):
 @pytest.mark.parametrize("failures", [1, 2, 3])
 def test_matcher_out_of_memory_retries_smaller_then_on_cpu(monkeypatch, caplog, failures):
     from popesfm.config import ModelConfig
-    from popesfm.models import match as M
+    from popesfm.models import matchers as M
+    from popesfm.models.matchers.sift import SIFT
 
     matcher = M.build_matcher("sift", ModelConfig(device="cpu"), max_size=400, min_size=200)
     img0 = _textured(300, 400, 0)
@@ -45,7 +46,7 @@ def test_matcher_out_of_memory_retries_smaller_then_on_cpu(monkeypatch, caplog, 
     expected = matcher.match(img0, img1)
     matcher.device = "cuda"  # as on a GPU; the simulated OOM below is what a full GPU raises
     seen = []
-    orig = M._SIFT._match_resized
+    orig = SIFT._match_resized
 
     def flaky(self, r0, r1, m0, m1):
         seen.append((max(r0.shape[:2]), self.device))
@@ -53,7 +54,7 @@ def test_matcher_out_of_memory_retries_smaller_then_on_cpu(monkeypatch, caplog, 
             raise _oom()
         return orig(self, r0, r1, m0, m1)
 
-    monkeypatch.setattr(M._SIFT, "_match_resized", flaky)
+    monkeypatch.setattr(SIFT, "_match_resized", flaky)
     caplog.set_level(logging.WARNING, logger="popesfm")
     if failures == 3:  # out of memory on the CPU too: a real error, not swallowed
         with pytest.raises(torch.cuda.OutOfMemoryError):
@@ -77,7 +78,8 @@ def test_matcher_out_of_memory_retries_smaller_then_on_cpu(monkeypatch, caplog, 
 
 def test_other_errors_are_not_taken_for_out_of_memory(monkeypatch):
     from popesfm.config import ModelConfig
-    from popesfm.models import match as M
+    from popesfm.models import matchers as M
+    from popesfm.models.matchers.sift import SIFT
 
     matcher = M.build_matcher("sift", ModelConfig(device="cpu"))
     calls = []
@@ -86,7 +88,7 @@ def test_other_errors_are_not_taken_for_out_of_memory(monkeypatch):
         calls.append(1)
         raise RuntimeError("shape mismatch")
 
-    monkeypatch.setattr(M._SIFT, "_match_resized", broken)
+    monkeypatch.setattr(SIFT, "_match_resized", broken)
     with pytest.raises(RuntimeError, match="shape mismatch"):
         matcher.match(_textured(64, 64, 1), _textured(64, 64, 2))
     assert len(calls) == 1  # no retry

@@ -8,7 +8,10 @@ import numpy as np
 import pytest
 
 from popesfm.config import ModelConfig
-from popesfm.models import match as M
+from popesfm.models import matchers as M
+from popesfm.models.matchers import base as MB
+from popesfm.models.matchers import loftr as ML
+from popesfm.models.matchers import xfeat as MX
 from popesfm.models import weights as W
 from popesfm.models.weights import MissingWeightsError
 from popesfm.types import Matches
@@ -175,14 +178,14 @@ def test_models_load_once_and_are_shared(pair, no_network):
     img0, img1, _ = pair
     a = M.build_matcher("xfeat", CPU, **SMALL)
     a.match(img0, img1)
-    keys = set(M._MODEL_CACHE)
+    keys = set(MB._MODEL_CACHE)
     b = M.build_matcher("xfeat", CPU, max_size=256, min_size=256)
     b.match(img0, img1)
-    assert set(M._MODEL_CACHE) == keys  # same (network, device, weight file): nothing reloaded
+    assert set(MB._MODEL_CACHE) == keys  # same (network, device, weight file): nothing reloaded
     assert any(k[0] == "xfeat" and k[1] == "cpu" for k in keys)
     star = M.build_matcher("xfeat-star", CPU, **SMALL)
     star.match(img0, img1)
-    assert set(M._MODEL_CACHE) == keys  # xfeat-star reuses the XFeat network
+    assert set(MB._MODEL_CACHE) == keys  # xfeat-star reuses the XFeat network
 
 
 def test_build_matcher_errors():
@@ -232,7 +235,7 @@ def test_loftr_architecture_and_checkpoint_roundtrip(no_weights, no_network, pai
     import kornia.feature as KF
 
     torch.manual_seed(0)
-    ref = KF.LoFTR(pretrained=None, config=M._loftr_config("outdoor"))
+    ref = KF.LoFTR(pretrained=None, config=ML._loftr_config("outdoor"))
     torch.save({"state_dict": ref.state_dict()}, no_weights / "loftr_outdoor.ckpt")  # kornia's file format
     M.clear_model_cache()
     m = M.build_matcher("loftr", CPU, max_size=160, min_size=128)
@@ -240,7 +243,7 @@ def test_loftr_architecture_and_checkpoint_roundtrip(no_weights, no_network, pai
     img0, img1, _ = pair
     res = m.match(img0, img1)  # runs end to end (random weights written by this test: no accuracy check)
     assert isinstance(res, Matches) and np.all((res.confidence >= 0) & (res.confidence <= 1))
-    loaded = next(v for k, v in M._MODEL_CACHE.items() if k[0] == "loftr-outdoor")
+    loaded = next(v for k, v in MB._MODEL_CACHE.items() if k[0] == "loftr-outdoor")
     assert not loaded.training
     for (k, a), (k2, b) in zip(ref.state_dict().items(), loaded.state_dict().items()):
         assert k == k2 and torch.equal(a, b)
@@ -330,7 +333,7 @@ def test_xfeat_spends_its_budget_inside_the_mask(pair, no_network):
     # without a mask it is exactly the package's own detectAndCompute
     with torch.inference_mode():
         path = m.weight_paths["xfeat"]
-        xf = m._model("xfeat", lambda: M._load_xfeat(path, "cpu"), path)
+        xf = m._model("xfeat", lambda: MX._load_xfeat(path, "cpu"), path)
         ref = xf.detectAndCompute(m._to_tensor(img0), top_k=64, detection_threshold=m.detection_threshold)[0]
     assert np.array_equal(ref["keypoints"].numpy() + 0.5, full)
     ij = np.floor(masked).astype(int)
@@ -372,13 +375,13 @@ def test_rotation_canvas_maps_the_pixel_grid_exactly():
     A, (w, h) = M.rotation_canvas(img.shape, 90)
     # COLMAP points: the top-left pixel's centre goes to the bottom-left, and back
     p = np.array([[0.5, 0.5], [79.5, 47.5], [10.25, 20.75]])
-    q = M._affine_points(A, p)
+    q = MB.affine_points(A, p)
     assert np.allclose(q[:2], [[0.5, 79.5], [47.5, 0.5]])
-    assert np.allclose(M._affine_points(A, q, inverse=True), p)
+    assert np.allclose(MB.affine_points(A, q, inverse=True), p)
     # 45 degrees: a larger canvas (multiples of the divisor) that holds every corner of the image
     A, (w, h) = M.rotation_canvas(img.shape, 45, divisor=32)
     assert w % 32 == 0 and h % 32 == 0
-    corners = M._affine_points(A, np.array([[0, 0], [80, 0], [0, 48], [80, 48]], float))
+    corners = MB.affine_points(A, np.array([[0, 0], [80, 0], [0, 48], [80, 48]], float))
     assert (corners >= -1e-9).all() and (corners[:, 0] <= w + 1e-9).all() and (corners[:, 1] <= h + 1e-9).all()
 
 

@@ -129,23 +129,6 @@ class TwoViewResult:
 # small helpers
 # ---------------------------------------------------------------------------------------------------
 
-def fundamental_inliers(kpts0: np.ndarray, kpts1: np.ndarray, max_error: float = 4.0, max_iters: int = 2000) -> int:
-    """Correspondences consistent with one fundamental matrix (OpenCV MAGSAC++, ``max_error`` px, seeded so
-    that a rerun gives the same count); 0 for fewer than 8."""
-    import cv2
-
-    if len(kpts0) < 8:
-        return 0
-    cv2.setRNGSeed(0)
-    try:
-        _F, inl = cv2.findFundamentalMat(np.asarray(kpts0, np.float64).reshape(-1, 2),
-                                         np.asarray(kpts1, np.float64).reshape(-1, 2),
-                                         cv2.USAC_MAGSAC, float(max_error), 0.999, int(max_iters))
-    except cv2.error:
-        return 0
-    return 0 if inl is None else int(inl.sum())
-
-
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle (degrees) of a rotation matrix."""
     c = (np.trace(np.asarray(R, dtype=np.float64)) - 1.0) / 2.0

@@ -132,8 +132,8 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
 
 
 def fundamental_inliers(m: Matches, max_error: float = 4.0) -> int:
-    """Inliers of a fundamental matrix fitted to ``m`` (``geometry.twoview.fundamental_inliers``)."""
-    from ..geometry.twoview import fundamental_inliers as f_inliers
+    """Inliers of a fundamental matrix fitted to ``m`` (``models.verify.fundamental_inliers``)."""
+    from ..models.verify import fundamental_inliers as f_inliers
 
     return f_inliers(m.kpts0, m.kpts1, max_error)
 
