@@ -105,7 +105,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="markdown table (a JSON file with every view beside it)")
     args = ap.parse_args(argv)
 
-    from popesfm.pose import load_models
+    from popesfm.models.loading import load_models
     from popesfm.sfm.mapper import ReconstructConfig
 
     work = Path(args.work)

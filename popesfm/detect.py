@@ -343,7 +343,7 @@ def _f_inliers(m: Matches, error_px: float) -> int:
 class Detector:
     """POPE's open-world detector, holding the models (loaded once, reused for every call).
 
-    ``models`` is a :class:`popesfm.pose.Models` (segmenter, descriptor, matcher) or anything with those
+    ``models`` is a :class:`popesfm.models.loading.Models` (segmenter, descriptor, matcher) or anything with those
     three attributes; ``matcher_name`` picks ``sigma`` when ``config.sigma`` is None.
     """
 

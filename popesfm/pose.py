@@ -27,9 +27,11 @@ import numpy as np
 from .config import ModelConfig
 from .detect import DetectConfig, Detection, DetectionError, Detector
 from .geometry.twoview import TwoViewConfig, relative_pose, scale_from_box
+from .models.loading import Models
+from .models.loading import load_models as _load_models
 from .types import Matches, PoseResult
 
-__all__ = ["PoseConfig", "Models", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
+__all__ = ["PoseConfig", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
            "read_pairs", "save_visualisation", "pose_from_detection", "default_K", "DEFAULT_MATCHER"]
 
 # Matcher of the pose task: XFeat* (semi-dense) was the most accurate offline matcher on the LM-O pairs and
@@ -62,52 +64,9 @@ class PoseConfig:
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
 
 
-class Models:
-    """The three networks of the pose task, loaded once and shared by every call.
-
-    Each is built on first use (``models.segmenter`` etc.), so a run that never segments (a reconstruction
-    with ``--masks``) never loads the segmenter; ``load_models(..., eager=True)`` builds all three at once
-    (a missing weight then fails before any work).  Objects given to the constructor are used as they are.
-    """
-
-    def __init__(self, segmenter: Any = None, descriptor: Any = None, matcher: Any = None,
-                 config: ModelConfig | None = None):
-        self.config = config if config is not None else _default_models()
-        self._segmenter, self._descriptor, self._matcher = segmenter, descriptor, matcher
-
-    @property
-    def segmenter(self) -> Any:
-        if self._segmenter is None:
-            from .models.segment import build_segmenter
-
-            self._segmenter = build_segmenter(self.config.segmenter, self.config)
-        return self._segmenter
-
-    @property
-    def descriptor(self) -> Any:
-        if self._descriptor is None:
-            from .models.describe import build_descriptor
-
-            # only the SAM-pooling descriptor needs the segmenter (it shares its image embedding)
-            seg = self.segmenter if "sam" in str(self.config.descriptor) else None
-            self._descriptor = build_descriptor(self.config.descriptor, self.config, segmenter=seg)
-        return self._descriptor
-
-    @property
-    def matcher(self) -> Any:
-        if self._matcher is None:
-            from .models.matchers import build_matcher
-
-            self._matcher = build_matcher(self.config.matcher, self.config)
-        return self._matcher
-
-    def __repr__(self) -> str:
-        c = self.config
-        return f"Models(segmenter={c.segmenter!r}, descriptor={c.descriptor!r}, matcher={c.matcher!r})"
-
-
 def load_models(config: PoseConfig | ModelConfig | None = None, eager: bool = True) -> Models:
-    """The segmenter, descriptor and matcher named in ``config``.
+    """The segmenter, descriptor and matcher of ``config`` (:func:`popesfm.models.loading.load_models`); without
+    a config, the pose task's (:data:`DEFAULT_MATCHER`, :data:`DEFAULT_DESCRIPTOR`).
 
     ``eager`` (default) builds all three now; ``eager=False`` builds each on first use.  Raises
     :class:`popesfm.models.weights.MissingWeightsError` (one-line message) when a weight is missing.
@@ -116,10 +75,7 @@ def load_models(config: PoseConfig | ModelConfig | None = None, eager: bool = Tr
         mc = config.models
     else:
         mc = config if config is not None else _default_models()
-    models = Models(config=mc)
-    if eager:
-        models.segmenter, models.descriptor, models.matcher  # noqa: B018 - build them now
-    return models
+    return _load_models(mc, eager)
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -284,7 +240,7 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     res.model = tv.model
     res.R, res.t = tv.R, tv.t
     if tv.R is not None and cfg.object_size is not None and det.box is not None:
-        pbox = _mask_box(det.prompt_crop)
+        pbox = _prompt_box(det.prompt_crop)
         if pbox is not None:
             try:
                 tm, _info = scale_from_box(tv.R, tv.t, Kp, pbox, Kt, det.box, object_size=cfg.object_size)
@@ -294,8 +250,8 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     return out(tv.status, tv.reason)
 
 
-def _mask_box(pc) -> np.ndarray | None:
-    """The prompt object's box in the prompt image's own pixels."""
+def _prompt_box(pc) -> np.ndarray | None:
+    """The prompt object's box in the prompt image's own pixels (None without a mask or for an empty one)."""
     from .crop import mask_box
 
     if pc.mask is None:
@@ -355,53 +311,59 @@ def estimate_pose_batch(pairs: Sequence[dict[str, Any]], config: PoseConfig | No
                         ) -> list[PoseResult]:
     """:func:`estimate_pose` over pairs (dicts with prompt, target, prompt_K, target_K, optional
     prompt_mask, object_size), loading the models once.  A pair that fails is a failed result with its
-    reason; the batch never stops on one pair.  ``progress``: a tqdm bar on stderr (True), none (False) or
-    a callback ``f(done, total)``."""
+    reason; the batch never stops on one pair.  ``progress``: a rich progress bar on stderr (True; removed
+    when the batch ends), none (False) or a callback ``f(done, total)``."""
     cfg = config or PoseConfig()
     models = models or load_models(cfg)
     detector = Detector(models, cfg.detect)
     results: list[PoseResult] = []
-    bar = None
+    bar = task = None
     if progress is True:
-        from tqdm import tqdm
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-        bar = tqdm(total=len(pairs), desc="pose", unit="pair", leave=False)
-    for i, p in enumerate(pairs):
-        pc = cfg
-        if p.get("object_size") is not None:
-            import copy
-
-            pc = copy.copy(cfg)
-            pc.object_size = float(p["object_size"])
-        mask = None
-        reason = None
-        if p.get("prompt_mask"):
-            from .io import ImageError, load_mask
-
-            try:
-                mask = load_mask(p["prompt_mask"])
-            except ImageError as exc:
-                reason = f"prompt_mask: {exc}"
-        if reason is not None:
-            res = _failed(reason)
-        else:
-            try:
-                res = estimate_pose(p["prompt"], p["target"], p.get("prompt_K"), p.get("target_K"), config=pc,
-                                    models=models, prompt_mask=mask, detector=detector)
-            except Exception as exc:  # one bad pair never stops the batch
-                from .models.weights import MissingWeightsError
-
-                if isinstance(exc, MissingWeightsError):
-                    raise
-                res = _failed(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
-        results.append(res)
+        bar = Progress(TextColumn("pose"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                       console=Console(stderr=True), transient=True)
+        task = bar.add_task("pose", total=len(pairs))
+        bar.start()
+    try:
+        for i, p in enumerate(pairs):
+            results.append(_batch_pair(p, cfg, models, detector))
+            if bar is not None:
+                bar.advance(task)
+            elif callable(progress):
+                progress(i + 1, len(pairs))
+    finally:
         if bar is not None:
-            bar.update(1)
-        elif callable(progress):
-            progress(i + 1, len(pairs))
-    if bar is not None:
-        bar.close()
+            bar.stop()
     return results
+
+
+def _batch_pair(p: dict[str, Any], cfg: PoseConfig, models: Models, detector: Detector) -> PoseResult:
+    """One pair of :func:`estimate_pose_batch`: a failed result for anything but a missing weight."""
+    pc = cfg
+    if p.get("object_size") is not None:
+        import copy
+
+        pc = copy.copy(cfg)
+        pc.object_size = float(p["object_size"])
+    mask = None
+    if p.get("prompt_mask"):
+        from .io import ImageError, load_mask
+
+        try:
+            mask = load_mask(p["prompt_mask"])
+        except ImageError as exc:
+            return _failed(f"prompt_mask: {exc}")
+    try:
+        return estimate_pose(p["prompt"], p["target"], p.get("prompt_K"), p.get("target_K"), config=pc,
+                             models=models, prompt_mask=mask, detector=detector)
+    except Exception as exc:  # one bad pair never stops the batch
+        from .models.weights import MissingWeightsError
+
+        if isinstance(exc, MissingWeightsError):
+            raise
+        return _failed(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
 
 
 def run_pairs_file(pairs_json: str | Path, out_json: str | Path, config: PoseConfig | None = None,

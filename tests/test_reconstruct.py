@@ -492,7 +492,7 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
     from types import SimpleNamespace
 
     from popesfm.io import load_mask, save_mask
-    from popesfm.pose import load_models
+    from popesfm.models.loading import load_models
     from popesfm.sfm.mapper import MapperConfig, _complete_mask, _silhouette_agreement
     from popesfm.sfm.state import OutputLayout
     from popesfm.sfm.views import View

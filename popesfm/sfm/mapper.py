@@ -455,7 +455,7 @@ class _Run:
         ``"detector"`` (POPE's detector over them)."""
         if kind not in self._models:
             if kind == "models":
-                from ..pose import load_models
+                from ..models.loading import load_models
 
                 # the segmenter is built only when the detector runs (not with --masks)
                 m = load_models(self.cfg.models, eager=False)
