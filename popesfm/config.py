@@ -11,6 +11,12 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+# The SAM-family segmenters' input geometry, here because ModelConfig.check validates encoder_canvas
+# against it and config sits below models/ (popesfm.models.segment and models.tinyvit import it from here).
+SAM_INPUT_SIZE = 1024  # every SAM-family encoder takes a 1024x1024 padded input
+SAM_INPUT_LONG_SIDE = 512  # default longest image side inside that input (SegmenterParams.input_long_side)
+SAM_EMBED_STRIDE = 16  # one embedding cell per 16x16 pixels of that input
+
 
 @dataclass
 class ModelConfig:
@@ -31,9 +37,7 @@ class ModelConfig:
 
     def check(self) -> None:
         """Raise ValueError (one line) for a value no backend can use."""
-        from .models.segment import SAM_INPUT_SIZE, SegmenterParams
-
-        c, lo = self.encoder_canvas, SegmenterParams().input_long_side  # the canvas holds the resized image
+        c, lo = self.encoder_canvas, SAM_INPUT_LONG_SIDE  # the canvas holds the resized image
         if not isinstance(c, int) or c % 64 or not lo <= c <= SAM_INPUT_SIZE:
             raise ValueError(f"models.encoder_canvas must be {lo}, {lo + 64}, ... or {SAM_INPUT_SIZE} (a multiple of "
                              f"64 that holds the image resized to {lo} px), got {c!r}")

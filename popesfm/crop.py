@@ -55,8 +55,16 @@ def make_crop(image: np.ndarray, box: np.ndarray, K: np.ndarray | None = None, s
 
 
 def mask_box(mask: np.ndarray) -> np.ndarray | None:
-    """Tight box (x0, y0, x1, y1) of a bool mask in pixel-corner coordinates, or None when empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    """Tight box (x0, y0, x1, y1) float64 of a mask (non-zero = inside) in COLMAP pixel-corner coordinates:
+    the first pixel's top-left corner to one past the last pixel, so a one-pixel mask at (i, j) gives
+    (j, i, j + 1, i + 1).
+
+    Empty-mask rule: an empty mask has no box and gives **None**; each caller decides what that means
+    (the whole image, a zero box, no view).
+    """
+    m = np.asarray(mask)
+    ys = np.flatnonzero(m.any(axis=1))
+    if len(ys) == 0:
         return None
-    return np.array([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], dtype=np.float64)
+    xs = np.flatnonzero(m.any(axis=0))
+    return np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from popesfm.config import ModelConfig
+from popesfm.crop import mask_box
 from popesfm.models import describe as D
 from popesfm.models import segment as S
 from popesfm.models import weights as W
@@ -123,7 +124,7 @@ def test_sam_pool(seg):
     best, sims = _rank_target(desc)
     assert best == "target", sims
     # region pooling with a box only (no mask) works too
-    box = D.mask_box(masks["blue"])
+    box = mask_box(masks["blue"])
     eb = desc.embed_regions(img, [None], [box])
     _check_unit(eb, 1)
     assert eb[0] @ e[2] > eb[0] @ e[0]

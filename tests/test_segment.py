@@ -9,6 +9,7 @@ import pytest
 from popesfm.config import ModelConfig
 from popesfm.models import segment as S
 from popesfm.models import weights as W
+from popesfm.models.tinyvit import CanvasTinyViT, StemCropTinyViT
 from popesfm.models.weights import MissingWeightsError
 from popesfm.types import Proposal
 
@@ -255,7 +256,7 @@ def test_small_encoder_canvas_matches_the_full_one(seg):
     pt = np.array([[0.55 * 320, 0.5 * 240]])
     assert iou(full.segment(img, points=pt).mask, seg.segment(img, points=pt).mask) > 0.9
     with pytest.raises(ValueError, match="multiple of 64"):
-        S._CanvasTinyViT(seg.model.image_encoder, 500, 480)
+        CanvasTinyViT(seg.model.image_encoder, 500, 480)
     # without the decoder's crop to the image's cells the small canvas is not used
     nocrop = S.SamSegmenter(seg.model, "mobilesam", params=S.SegmenterParams(crop_embedding=False))
     assert nocrop._small_encoder() is None
@@ -285,7 +286,7 @@ def test_stem_crop_gives_the_whole_canvas_embedding(seg, shape):
         enc._blank = saved
     assert not torch.allclose(a, c, atol=1e-3)
     with pytest.raises(ValueError, match="stem_margin"):
-        S._StemCropTinyViT(seg.model.image_encoder, 8)
+        StemCropTinyViT(seg.model.image_encoder, 8)
 
 
 def test_encoder_canvas_is_a_model_setting():

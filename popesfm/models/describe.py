@@ -31,6 +31,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 
+from ..crop import mask_box
 from . import weights as _weights
 
 
@@ -97,14 +98,6 @@ def crop_box(image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
     return out, mo
 
 
-def mask_box(mask: np.ndarray) -> np.ndarray:
-    ys = np.flatnonzero(mask.any(axis=1))
-    xs = np.flatnonzero(mask.any(axis=0))
-    if len(xs) == 0:
-        return np.array([0.0, 0.0, mask.shape[1], mask.shape[0]])
-    return np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)
-
-
 def _check(images: Sequence[np.ndarray], masks) -> list[np.ndarray | None]:
     if masks is None:
         masks = [None] * len(images)
@@ -146,7 +139,14 @@ class _RegionsByCrops:
         n = len(masks) if masks is not None else len(boxes or [])
         for i in range(n):
             m = None if masks is None else masks[i]
-            b = boxes[i] if boxes is not None else (mask_box(m) if m is not None else None)
+            if boxes is not None:
+                b = boxes[i]
+            elif m is not None:  # the mask's box; an empty mask stands for the whole image
+                b = mask_box(m)
+                if b is None:
+                    b = np.array([0.0, 0.0, m.shape[1], m.shape[0]])
+            else:
+                b = None
             if b is None:
                 raise ValueError("embed_regions needs a mask or a box per region")
             c, cm = crop_box(image, enlarge_box(b, self.params.crop_enlarge), m)
@@ -262,7 +262,7 @@ class SamPoolDescriptor:
         return l2n(np.stack(out)) if out else np.zeros((0, feats.shape[0]), np.float32)
 
     def _canvas(self, crop: np.ndarray, mask: np.ndarray | None):
-        from .segment import SAM_INPUT_SIZE
+        from ..config import SAM_INPUT_SIZE
 
         side = int(getattr(self.segmenter.params, "input_long_side", SAM_INPUT_SIZE))
         im, m = _resize_long(crop, mask, min(self.params.sam_crop_long_side, side))
@@ -300,7 +300,7 @@ def load_disk(device: str = "cpu", allow_download: bool = False):
             return _DISK_CACHE[key]
     from kornia.feature import DISK
 
-    from .segment import load_checked, load_state_dict_file
+    from .checkpoint import load_checked, load_state_dict_file
 
     sd = load_state_dict_file(path, "disk")
     sd = sd.get("extractor", sd)
@@ -359,7 +359,7 @@ def load_dinov2(device: str = "cpu", allow_download: bool = False, img_size: int
             return _DINO_CACHE[key]
     from timm.models.vision_transformer import checkpoint_filter_fn
 
-    from .segment import load_checked, load_state_dict_file
+    from .checkpoint import load_checked, load_state_dict_file
 
     model = build_dinov2_architecture(img_size)
     sd = load_state_dict_file(path, "dinov2")

@@ -34,11 +34,12 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..config import SAM_EMBED_STRIDE, SAM_INPUT_LONG_SIDE, SAM_INPUT_SIZE
+from ..crop import mask_box
 from ..types import Proposal
 from . import weights as _weights
-
-SAM_INPUT_SIZE = 1024  # every SAM-family encoder takes a 1024x1024 padded input
-SAM_EMBED_STRIDE = 16  # one embedding cell per 16x16 pixels of that input
+from .checkpoint import load_checked, load_state_dict_file
+from .tinyvit import CanvasTinyViT, StemCropTinyViT
 
 
 @dataclass(frozen=True)
@@ -60,8 +61,9 @@ class SegmenterParams:
     max_proposals: int = 200  # at most this many proposals, best predicted IoU first
     multimask: bool = True  # decode SAM's three ambiguity masks per grid point (else its single mask)
     crop_embedding: bool = True  # decode only over the embedding cells covering the image (not padding)
-    input_long_side: int = 512  # the image's longest side is resized to this (<= 1024) inside the padded
-    # 1024x1024 encoder input; below 1024 the decoder (whose cost grows with the covered cells) is cheaper
+    # the image's longest side is resized to this (<= 1024, default 512) inside the padded 1024x1024 encoder
+    # input; below 1024 the decoder (whose cost grows with the covered cells) is cheaper
+    input_long_side: int = SAM_INPUT_LONG_SIDE
     # Side of the square canvas the image encoder runs on.  SAM pads every image to 1024x1024; MobileSAM's
     # TinyViT has only convolutions and windowed attention, so the same weights run on a smaller canvas that
     # still holds the resized image (input_long_side): 512 makes the encoder 6x faster at the same LM-O
@@ -104,104 +106,6 @@ class Segmenter(Protocol):
         """Input-image pixels per embedding cell: cell (i, j) covers x in [j*s, (j+1)*s), y in [i*s, (i+1)*s)."""
 
 
-class _CanvasTinyViT:
-    """TinyViT (MobileSAM's image encoder) with the same weights on a smaller square canvas.
-
-    Every spatial size inside TinyViT follows from its input side (a stride-4 stem, then stages at 1/8 and
-    1/16 with windowed attention, padded to whole windows), except two constants: each stage's stored
-    ``input_resolution`` (used to reshape token sequences) and the 64x64 reshape before the neck.  A copy
-    of the encoder with those scaled to ``side`` runs the same computation on an image padded to
-    ``side`` x ``side`` instead of 1024 x 1024; the embedding has ``side / 16`` cells per side and cell
-    (i, j) covers the same input pixels as in SAM's 64x64 one, so prompts, the decoder's crop of the image's
-    cells and the dense positional encoding are unchanged.  Only cells next to the padding differ slightly
-    (their windows and convolutions see zeros where SAM sees encoded padding).
-    """
-
-    def __init__(self, encoder: Any, side: int, long_side: int):
-        import copy
-
-        if side % 64 or side < long_side:
-            raise ValueError(f"segmenter encoder_canvas must be a multiple of 64 and >= input_long_side "
-                             f"({long_side}), got {side}")
-        full = int(getattr(encoder, "img_size", SAM_INPUT_SIZE))
-        enc = copy.deepcopy(encoder)
-        for m in enc.modules():
-            for attr in ("input_resolution", "patches_resolution"):
-                r = getattr(m, attr, None)
-                if isinstance(r, (tuple, list)) and len(r) == 2:
-                    setattr(m, attr, tuple(int(v) * side // full for v in r))
-        enc.img_size = side
-        self.encoder = enc.eval()
-        self.canvas = side
-        self.cells = side // SAM_EMBED_STRIDE
-
-    def __call__(self, x):
-        return _tinyvit_tail(self.encoder, self.encoder.patch_embed(x), 0, self.cells)
-
-
-def _tinyvit_tail(encoder: Any, x, first_layer: int, cells: int):
-    """TinyViT's forward from ``layers[first_layer]`` on: the remaining stages, then the token sequence as a
-    ``cells`` x ``cells`` grid through the neck (as ``TinyViT.forward_features``, whose grid is fixed at 64)."""
-    for layer in encoder.layers[first_layer:]:
-        x = layer(x)
-    b, _, c = x.shape
-    return encoder.neck(x.view(b, cells, cells, c).permute(0, 3, 1, 2))
-
-
-class _StemCropTinyViT:
-    """MobileSAM's TinyViT on SAM's 1024x1024 canvas, with the convolution stem and first stage computed
-    only where the image is.
-
-    ``patch_embed`` (two stride-2 3x3 convolutions) and ``layers[0]`` (two MBConv blocks with 3x3 depthwise
-    convolutions, then a PatchMerging with a stride-2 3x3 depthwise convolution) are convolutions only: the
-    stage-1 cell covering input pixels [8i, 8i + 8) sees pixels [8i - 15, 8i + 15] (stem 4i +- 3 at 1/4,
-    +-2 from the two MBConvs, then 2i +- 1 at the merge).  SAM's input is the resized image at the top-left
-    and zeros elsewhere, so a cell whose receptive field lies in the zeros equals the same cell of a blank
-    canvas, computed once.  The image plus two ``margin`` bands (whole 32-px blocks) is run for real; its
-    cells up to one margin short of that crop's border are kept, the rest come from the blank canvas.  With
-    ``margin`` >= 16 the kept cells never see the crop's border and the others see only zeros, so the
-    windowed-attention stages and the neck get exactly SAM's stage-1 input (tests compare with the whole
-    canvas).
-    """
-
-    RECEPTIVE_PX = 16  # the smallest margin that keeps the result exact (see above)
-
-    def __init__(self, encoder: Any, margin: int):
-        if margin < self.RECEPTIVE_PX:
-            raise ValueError(f"segmenter stem_margin must be 0 or >= {self.RECEPTIVE_PX} px, got {margin}")
-        self.encoder = encoder
-        self.margin = int(margin)
-        self._blank: dict[tuple, Any] = {}
-
-    def _stem(self, x):
-        return self.encoder.layers[0](self.encoder.patch_embed(x))
-
-    def __call__(self, x, image_hw: tuple[int, int]):
-        """``x``: SAM's normalised, zero-padded (1, 3, 1024, 1024) input; ``image_hw``: the resized image's
-        size inside it (top-left).  Returns the (1, 256, 64, 64) embedding."""
-        import torch
-
-        e = self.encoder
-        side = x.shape[-1]
-        m = self.margin
-        sh, sw = (min(side, -(-(v + 2 * m) // 32) * 32) for v in image_hw)
-        if sh * sw > 0.6 * side * side:  # little to save
-            return e(x)
-        key = (x.dtype, x.device, side)
-        blank = self._blank.get(key)
-        if blank is None:
-            blank = self._stem(torch.zeros_like(x))
-            self._blank[key] = blank
-        c = blank.shape[-1]
-        g = side // 8
-        y = self._stem(x[:, :, :sh, :sw]).reshape(1, sh // 8, sw // 8, c)
-        kh = sh // 8 if sh == side else (sh - m) // 8  # cells whose receptive field lies inside the crop
-        kw = sw // 8 if sw == side else (sw - m) // 8
-        out = blank.reshape(1, g, g, c).clone()
-        out[:, :kh, :kw] = y[:, :kh, :kw]
-        return _tinyvit_tail(e, out.reshape(1, g * g, c), 1, side // SAM_EMBED_STRIDE)
-
-
 @dataclass
 class _Embedding:
     features: Any  # torch.Tensor (1, C, h, w) on the model's device: 64x64 (SAM) or encoder_canvas / 16
@@ -242,8 +146,8 @@ class SamSegmenter:
         self._long_side = int(min(SAM_INPUT_SIZE, max(64, self.params.input_long_side)))
         self._resize = resize_cls(self._long_side) if resize_cls is not None else None
         self._cache: OrderedDict[tuple, _Embedding] = OrderedDict()
-        self._small: _CanvasTinyViT | None = None  # the encoder on a smaller canvas (built on first use)
-        self._stem_crop: _StemCropTinyViT | None = None  # the 1024 canvas with the stem run on the image only
+        self._small: CanvasTinyViT | None = None  # the encoder on a smaller canvas (built on first use)
+        self._stem_crop: StemCropTinyViT | None = None  # the 1024 canvas with the stem run on the image only
         self._lock = threading.Lock()
         self.last_timing: dict[str, float] = {}
 
@@ -292,7 +196,7 @@ class SamSegmenter:
         if margin <= 0 or type(self.model.image_encoder).__name__ != "TinyViT":
             return None
         if self._stem_crop is None or self._stem_crop.margin != margin:
-            self._stem_crop = _StemCropTinyViT(self.model.image_encoder, margin)
+            self._stem_crop = StemCropTinyViT(self.model.image_encoder, margin)
         return self._stem_crop
 
     def _small_encoder(self):
@@ -303,7 +207,7 @@ class SamSegmenter:
             return None
         enc = self._small
         if enc is None or enc.canvas != side:
-            enc = _CanvasTinyViT(self.model.image_encoder, side, self._long_side)
+            enc = CanvasTinyViT(self.model.image_encoder, side, self._long_side)
             self._small = enc
         return enc
 
@@ -408,12 +312,10 @@ class SamSegmenter:
         return 4.0 * max(h, w) / self._long_side
 
     @staticmethod
-    def _mask_box(mask: np.ndarray) -> np.ndarray:
-        ys = np.flatnonzero(mask.any(axis=1))
-        xs = np.flatnonzero(mask.any(axis=0))
-        if len(xs) == 0:
-            return np.zeros(4)
-        return np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)
+    def _proposal_box(mask: np.ndarray) -> np.ndarray:
+        """A proposal's box (:func:`popesfm.crop.mask_box`); an empty mask's proposal has the zero box."""
+        box = mask_box(mask)
+        return np.zeros(4) if box is None else box
 
     def segment(self, image: np.ndarray, points: np.ndarray | None = None, labels: np.ndarray | None = None,
                 box: np.ndarray | None = None, multimask: bool = True) -> Proposal:
@@ -440,7 +342,7 @@ class SamSegmenter:
         best = int(torch.argmax(iou[0]))
         full = self._upsample(low[0, best:best + 1], emb)[0] > self.model.mask_threshold
         mask = full.cpu().numpy()
-        return Proposal(mask=mask, box=self._mask_box(mask), score=float(np.clip(float(iou[0, best]), 0, 1)))
+        return Proposal(mask=mask, box=self._proposal_box(mask), score=float(np.clip(float(iou[0, best]), 0, 1)))
 
     def grid_points(self, image_shape: tuple[int, ...], n: int | None = None) -> np.ndarray:
         """The automatic prompt grid (n*n, 2) in COLMAP coordinates (cell centres)."""
@@ -539,7 +441,7 @@ class SamSegmenter:
             for m, s in zip(full, iou[idx].cpu().numpy()):
                 if m.sum() < p.min_area:
                     continue
-                out.append(Proposal(mask=m, box=self._mask_box(m), score=float(np.clip(s, 0.0, 1.0))))
+                out.append(Proposal(mask=m, box=self._proposal_box(m), score=float(np.clip(s, 0.0, 1.0))))
         self.last_timing["total"] = time.perf_counter() - t0
         return out
 
@@ -588,39 +490,6 @@ def build_architecture(name: str) -> Any:
         raise ValueError(f"unknown segmenter {name!r}; known: {', '.join(_BACKENDS)}")
     mod, _ = _arch_module(name)
     return mod.sam_model_registry[_BACKENDS[name][1]](checkpoint=None)
-
-
-def load_state_dict_file(path, model_name: str) -> dict:
-    """Read a checkpoint file as a flat state dict (unwrapping ``{"model": ...}`` / ``{"state_dict": ...}``)."""
-    import torch
-
-    try:
-        sd = torch.load(str(path), map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise _weights.MissingWeightsError(
-            f"{model_name}: cannot read weight file {path} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})"
-        ) from None
-    if isinstance(sd, dict):
-        for k in ("model", "state_dict"):
-            if k in sd and isinstance(sd[k], dict):
-                sd = sd[k]
-    if not isinstance(sd, dict):
-        raise _weights.MissingWeightsError(f"{model_name}: weight file {path} does not hold a state dict")
-    return sd
-
-
-def load_checked(model: Any, sd: dict, model_name: str, path) -> None:
-    """``load_state_dict(strict=True)`` with a one-line error naming the file when it does not fit."""
-    own = model.state_dict()
-    missing = [k for k in own if k not in sd]
-    unexpected = [k for k in sd if k not in own]
-    badshape = [k for k in own if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
-    if missing or unexpected or badshape:
-        ex = (missing or unexpected or badshape)[0]
-        raise _weights.MissingWeightsError(
-            f"{model_name}: weight file {path} does not fit the architecture ({len(missing)} missing, "
-            f"{len(unexpected)} unexpected, {len(badshape)} mis-shaped keys, e.g. {ex!r})")
-    model.load_state_dict(sd, strict=True)
 
 
 _MODEL_CACHE: dict[tuple, Any] = {}

@@ -91,24 +91,6 @@ def _cached(key: tuple, loader: Callable[[], Any]) -> Any:
         return _MODEL_CACHE[key]
 
 
-def torch_load(path) -> dict:
-    import torch
-
-    return torch.load(str(path), map_location="cpu", weights_only=True)
-
-
-def load_strict(module, state_dict: dict, what: str, path) -> None:
-    """Load ``state_dict``; every learned parameter must be present (derived buffers may be missing)."""
-    result = module.load_state_dict(state_dict, strict=False)
-    params = dict(module.named_parameters())
-    missing = [k for k in result.missing_keys if k in params]
-    if missing or result.unexpected_keys:
-        raise RuntimeError(
-            f"{what}: weight file {path} does not fit the architecture "
-            f"(missing {len(missing)} parameters, e.g. {missing[:2]}; unexpected {result.unexpected_keys[:2]})")
-    module.eval()
-
-
 # ----------------------------------------------------------------------------------------------------
 # Resizing and masks
 # ----------------------------------------------------------------------------------------------------

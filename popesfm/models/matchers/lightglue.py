@@ -14,9 +14,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..checkpoint import load_parameters, torch_load
 from ..verify import fundamental_inliers
-from .base import (BackendInfo, BaseMatcher, check_image, load_strict, prepare_mask, resize_for_matching,
-                   rotate_image, torch_load)
+from .base import BackendInfo, BaseMatcher, check_image, prepare_mask, resize_for_matching, rotate_image
 
 # Keypoints per image that score an in-plane rotation (``rotation_scores``; 4x cheaper than 2048)
 ROTATION_SCORE_KEYPOINTS = 1024
@@ -42,7 +42,7 @@ def _load_lightglue(features: str, path, device: str):
                .replace(f"cross_attn.{i}.", f"transformers.{i}.cross_attn."): v for k, v in sd.items()}
     # v0.1 checkpoints carry an unused scalar ``log_assignment.i.r`` per layer (the reference loads non-strictly)
     sd = {k: v for k, v in sd.items() if not (k.startswith("log_assignment.") and k.endswith(".r"))}
-    load_strict(model, sd, f"LightGlue ({features})", path)
+    load_parameters(model, sd, f"LightGlue ({features})", path)
     return model.to(device)
 
 
@@ -51,7 +51,7 @@ def _load_disk(path, device: str):
 
     model = KF.DISK()
     sd = torch_load(path)
-    load_strict(model, sd.get("extractor", sd), "DISK", path)
+    load_parameters(model, sd.get("extractor", sd), "DISK", path)
     return model.to(device)
 
 
@@ -59,7 +59,7 @@ def _load_aliked(path, device: str):
     import kornia.feature as KF
 
     model = KF.ALIKED("aliked-n16")
-    load_strict(model, torch_load(path), "ALIKED", path)
+    load_parameters(model, torch_load(path), "ALIKED", path)
     return model.to(device)
 
 

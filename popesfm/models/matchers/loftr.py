@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import copy
 
-from .base import BackendInfo, BaseMatcher, load_strict, torch_load
+from ..checkpoint import load_parameters, torch_load
+from .base import BackendInfo, BaseMatcher
 
 
 def _loftr_config(variant: str) -> dict:
@@ -26,7 +27,7 @@ def _load_loftr(variant: str, path, device: str):
     model = KF.LoFTR(pretrained=None, config=_loftr_config(variant))  # no download
     ckpt = torch_load(path)
     sd = ckpt.get("state_dict", ckpt) if isinstance(ckpt, dict) else ckpt
-    load_strict(model, sd, f"LoFTR ({variant})", path)
+    load_parameters(model, sd, f"LoFTR ({variant})", path)
     return model.to(device)
 
 

@@ -16,7 +16,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .base import BackendInfo, BaseMatcher, inside_mask, torch_load
+from ..checkpoint import torch_load
+from .base import BackendInfo, BaseMatcher, inside_mask
 from .lightglue import LightGlueMatcher
 
 
@@ -38,8 +39,6 @@ class XFeatLighterGlue(LightGlueMatcher):
     lightglue_key = "xfeat/lighterglue"
 
     def _extract(self, image, mask):
-        import torch
-
         path = self.weight_paths["xfeat"]
         xf = self._model("xfeat", lambda: _load_xfeat(path, self.device), path)
         kpts, desc = _xfeat_sparse(xf, self._to_tensor(image), self.max_keypoints, self.detection_threshold,
