@@ -10,7 +10,7 @@ the same proposals are scored by the other rules, so every rule sees identical p
   proposals are recomputed, the table says in how many views they differ): among the top 3 of the
   retrieval plus SAM's mask for their union box (when it resembles the prompt at least as much), the
   largest area per distance of the centroid from the image centre, a mask that surrounds another
-  candidate excluded (``popesfm.detect.choose_subject``); ``subject without union``: the same on the
+  candidate excluded (``popesfm.subject.choose_subject``); ``subject without union``: the same on the
   top 3 alone;
 * ``largest`` / ``central``: the largest / the most central of the top 3 (the two halves of ``subject``);
 * ``best proposal``: the proposal closest to the GT mask (the best any rule could do among the proposals;
@@ -49,8 +49,9 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
 def evaluate_set(name: str, images: Path, masks: Path, prompt: Path, K: np.ndarray | None,
                  prompt_K: np.ndarray | None, models, top_k: int = 3) -> dict:
     """Per view: the GT-mask IoU of each rule's choice (see the module docstring)."""
-    from popesfm.detect import DetectConfig, Detector, centre_distance, choose_subject
+    from popesfm.detect import DetectConfig, Detector
     from popesfm.io import load_image, load_mask
+    from popesfm.subject import centre_distance, choose_subject
 
     class _Keeping(Detector):  # keeps the proposals of the last call for the other rules
         def _proposals(self, pc, target, seconds):

@@ -117,7 +117,3 @@ def apply_overrides(cfg: Any, overrides: list[str] | tuple[str, ...]) -> Any:
         except ValueError as exc:
             raise ValueError(f"bad value for {path!r}: {exc}") from None
     return cfg
-
-
-def to_dict(cfg: Any) -> dict[str, Any]:
-    return dataclasses.asdict(cfg)

@@ -12,7 +12,7 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    frame (with the prompt shrunk to ``guide_prompt_size`` so that its scale is near the object's in a
    full frame), optionally peaks of the similarity between the prompt's SAM features and the target's,
    plus an optional coarse grid (``grid_points``).  ``proposals="grid"`` is the automatic grid.  Recall of
-   each guide against the grid on LM-O: docs/benchmarks.md.
+   each guide against the grid on LM-O: docs/benchmarks.md.  The guides are in :mod:`popesfm.guides`.
 3. **Crops**: each proposal box enlarged by ``crop_enlarge`` (30 %), made square, resized to ``crop_size``
    (512) with the crop's intrinsics (:func:`popesfm.crop.make_crop`).
 4. **Global retrieval**: cosine similarity of the prompt's global descriptor with each proposal's; the
@@ -22,10 +22,10 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.  The
    criterion is chosen per matcher (see below).  ``mode="global-only"`` skips this step (top-1 of the
    retrieval, the paper's ablation row).  ``select="subject"`` (the reconstruction's default) replaces
-   the re-rank by a prior of photos taken of one object: among the top-K, the proposal with the largest
-   area per distance of its centroid from the image centre (:func:`subject_score`), unless it surrounds
-   another candidate (the ground around the object; :func:`choose_subject`); SAM's mask for the box around
-   the top-K joins the candidates when it resembles the prompt at least as much as that pick
+   the re-rank by a prior of photos taken of one object (:mod:`popesfm.subject`): among the top-K, the
+   proposal with the largest area per distance of its centroid from the image centre (``subject_score``),
+   unless it surrounds another candidate (the ground around the object; ``choose_subject``); SAM's mask for
+   the box around the top-K joins the candidates when it resembles the prompt at least as much as that pick
    (``subject_union``: an object made of parts that SAM proposes one by one).  On views that show a
    side of the object the prompt does not, the re-rank has nothing to match and picks by noise, and where
    it has, it prefers the one face that matches over the whole object (measured in docs/benchmarks.md,
@@ -57,6 +57,8 @@ import cv2
 import numpy as np
 
 from .crop import make_crop
+from .guides import clusters, colour_peaks, peaks
+from .subject import choose_subject
 from .types import Crop, Matches, Proposal
 
 __all__ = ["DetectConfig", "Detection", "Detector", "SIGMA", "DetectionError"]
@@ -84,68 +86,6 @@ SIGMA: dict[str, float] = {
 }
 MODES = ("full", "global-only", "whole-image")
 SELECT = ("rerank", "subject")
-
-
-def subject_score(mask: np.ndarray, eps: float = 0.05) -> float:
-    """How much a proposal looks like the subject of a photo taken of it: its area (a fraction of the image)
-    over the distance of its centroid from the image centre (in image widths / heights) plus ``eps``.
-
-    Photos of one object (the reconstruction's input) frame it large and near the centre; a face of the
-    object is smaller than the whole, a distractor or the ground is off-centre.  Used by
-    ``DetectConfig.select="subject"`` among the ``top_k`` proposals of the global retrieval (through
-    :func:`choose_subject`).
-    """
-    m = np.asarray(mask, bool)
-    if not m.any():
-        return 0.0
-    return float(m.mean()) / (centre_distance(m) + float(eps))
-
-
-def centre_distance(mask: np.ndarray) -> float:
-    """Distance of the mask's centroid from the image centre, in image widths / heights (1.0 if empty)."""
-    m = np.asarray(mask, bool)
-    h, w = m.shape
-    ys, xs = np.nonzero(m)
-    if len(xs) == 0:
-        return 1.0
-    return float(np.hypot((xs.mean() + 0.5) / w - 0.5, (ys.mean() + 0.5) / h - 0.5))
-
-
-def _fill_holes(mask: np.ndarray) -> np.ndarray:
-    """``mask`` with its holes (background regions not connected to the image border) filled."""
-    m = np.asarray(mask, bool)
-    _, lab = cv2.connectedComponents((~m).astype(np.uint8), connectivity=4)
-    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
-    hole = ~m & ~np.isin(lab, border)
-    return m | hole
-
-
-def choose_subject(masks: list[np.ndarray], eps: float = 0.05) -> tuple[int, list[float], list[bool]]:
-    """The subject among candidate masks (the retrieval's top K): the best :func:`subject_score` among the
-    candidates that do not *surround* another one.  A mask surrounds another when that one lies in its
-    holes (>= 90 % of it inside the filled mask, <= 10 % on the mask itself): the ground or table around
-    the object, large and centred, is the object's background, not the object.  Not caught: a ground
-    whose gap around the object reaches the image border (the object's outline crosses the ground's, as
-    for an object standing up into the wall behind it); there the score alone decides.  Masks of any
-    dtype (non-zero = inside).  Returns (index into ``masks``, every candidate's score, every candidate's
-    "surrounds another" flag)."""
-    masks = [np.asarray(m, bool) for m in masks]
-    scores = [subject_score(m, eps) for m in masks]
-    areas = [float(m.sum()) for m in masks]
-    surrounds = [False] * len(masks)
-    for a, ma in enumerate(masks):
-        filled = None
-        for b, mb in enumerate(masks):
-            if a == b or areas[b] == 0 or areas[b] >= areas[a]:
-                continue
-            if float((mb & ma).sum()) > 0.1 * areas[b]:
-                continue
-            filled = _fill_holes(ma) if filled is None else filled
-            if float((mb & filled).sum()) >= 0.9 * areas[b]:
-                surrounds[a] = True
-                break
-    eligible = [i for i in range(len(masks)) if not surrounds[i]] or list(range(len(masks)))
-    return max(eligible, key=lambda i: scores[i]), scores, surrounds
 
 
 class DetectionError(ValueError):
@@ -179,7 +119,7 @@ class DetectConfig:
     guide_colour: bool = True  # point prompts at peaks of the prompt's colour-histogram back-projection
     # ... and up to max_guided more colour peaks spread over the view (>= a tenth of its longer side apart):
     # for an object on a large region of one prompt colour (lego's base plate), where every peak lands on
-    # that region; off by default (it cost the demo scene a view: docs/benchmarks.md, session 10)
+    # that region; off by default (it cost the demo scene a view: docs/benchmarks.md, "spread colour seeds")
     guide_colour_spread: bool = False
     guide_matches: bool = True  # point prompts at clusters of the prompt's whole-frame matches
     guide_prompt_size: int = 160  # the prompt's longer side for the whole-frame guide matching
@@ -255,82 +195,6 @@ def _dilate(mask: np.ndarray, px: int) -> np.ndarray:
         return mask
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     return cv2.dilate(mask.astype(np.uint8), k) > 0
-
-
-def _clusters(pts: np.ndarray, weights: np.ndarray, radius: float, max_n: int) -> np.ndarray:
-    """Greedy density clusters: repeatedly take the point with the largest weighted neighbour count
-    within ``radius``; return up to ``max_n`` such points (members of the densest clusters first)."""
-    if len(pts) == 0:
-        return np.zeros((0, 2))
-    d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
-    near = d2 <= radius ** 2
-    alive = np.ones(len(pts), bool)
-    out = []
-    while alive.any() and len(out) < max_n:
-        dens = (near[:, alive] * weights[alive][None]).sum(1)
-        dens[~alive] = -1
-        i = int(np.argmax(dens))
-        if dens[i] <= 0:
-            break
-        members = near[i] & alive
-        # the member closest to the weighted mean (a point on the object, not between parts)
-        c = (pts[members] * weights[members, None]).sum(0) / max(weights[members].sum(), 1e-9)
-        j = np.flatnonzero(members)[np.argmin(((pts[members] - c) ** 2).sum(1))]
-        out.append(pts[j])
-        alive &= ~(d2[i] <= (2 * radius) ** 2)
-    return np.asarray(out).reshape(-1, 2)
-
-
-def _peaks(heat: np.ndarray, max_n: int, min_dist: int = 2) -> list[tuple[int, int, float]]:
-    """Local maxima (row, col, value) of a 2-D map, best first, at least ``min_dist`` cells apart."""
-    h = heat.copy()
-    out = []
-    for _ in range(max_n):
-        i = int(np.argmax(h))
-        r, c = divmod(i, h.shape[1])
-        v = float(h[r, c])
-        if not np.isfinite(v) or v <= -1e8:
-            break
-        out.append((r, c, v))
-        h[max(0, r - min_dist):r + min_dist + 1, max(0, c - min_dist):c + min_dist + 1] = -1e9
-    return out
-
-
-def _colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int,
-                  spread: bool = False) -> np.ndarray:
-    """Peaks (COLMAP points) of the back-projection of the prompt object's hue/saturation histogram.
-
-    Each bin's value is the likelihood ratio between the prompt's object pixels and the whole target
-    (colours common in the target count little), capped at its 95th percentile; the back-projection is
-    blurred at 1/40 of the target's longer side and its ``max_n`` best maxima taken at least 24 px apart;
-    with ``spread``, up to ``max_n`` more at least a tenth of that side apart, those not already near one
-    (a large uniform region of one prompt colour, such as a base plate, otherwise takes every peak and SAM
-    gets no point on the object's other colours).
-    """
-    hp = cv2.cvtColor(prompt, cv2.COLOR_RGB2HSV)
-    ht = cv2.cvtColor(target, cv2.COLOR_RGB2HSV)
-    m = None if mask is None else mask.astype(np.uint8)
-    bins, ranges = [30, 16], [0, 180, 0, 256]
-    fg = cv2.calcHist([hp], [0, 1], m, bins, ranges)
-    bg = cv2.calcHist([ht], [0, 1], None, bins, ranges)
-    ratio = (fg / max(float(fg.sum()), 1.0)) / (bg / max(float(bg.sum()), 1.0) + 1e-6)
-    if not (fg > 0).any():
-        return np.zeros((0, 2))
-    ratio = np.minimum(ratio, np.percentile(ratio[fg > 0], 95))
-    ratio = (ratio / max(float(ratio.max()), 1e-12) * 255).astype(np.float32)
-    bp = cv2.calcBackProject([ht], [0, 1], ratio, ranges, 1).astype(np.float32)
-    s = max(target.shape[:2]) / 40.0
-    k = int(2 * s) | 1
-    bp = cv2.GaussianBlur(bp, (k, k), s)
-    cell = 8
-    small = cv2.resize(bp, (max(1, bp.shape[1] // cell), max(1, bp.shape[0] // cell)), interpolation=cv2.INTER_AREA)
-    pk = _peaks(small, max_n, min_dist=3)
-    wide = max(3, int(round(max(target.shape[:2]) / (10 * cell))))
-    if spread and wide > 3:
-        pk += [q for q in _peaks(small, max_n, min_dist=wide)
-               if all(max(abs(q[0] - r), abs(q[1] - c)) > 3 for r, c, _ in pk)]
-    sx, sy = bp.shape[1] / small.shape[1], bp.shape[0] / small.shape[0]
-    return np.array([[(c + 0.5) * sx, (r + 0.5) * sy] for r, c, v in pk if v > 0]).reshape(-1, 2)
 
 
 def _f_inliers(m: Matches, error_px: float) -> int:
@@ -426,7 +290,7 @@ class Detector:
         pts = []
         if cfg.guide_colour:
             t0 = time.perf_counter()
-            pts.append(_colour_peaks(pc.image, pc.mask, target, cfg.max_guided, spread=cfg.guide_colour_spread))
+            pts.append(colour_peaks(pc.image, pc.mask, target, cfg.max_guided, spread=cfg.guide_colour_spread))
             seconds["guide_colour"] = time.perf_counter() - t0
         if cfg.guide_matches:
             t0 = time.perf_counter()
@@ -435,7 +299,7 @@ class Detector:
             m = self._guide_matcher().match(small.image, target, small.mask, None)
             seconds["guide_match"] = time.perf_counter() - t0
             if len(m):
-                pts.append(_clusters(m.kpts1, m.confidence, cfg.cluster_radius * max(h, w), cfg.max_guided))
+                pts.append(clusters(m.kpts1, m.confidence, cfg.cluster_radius * max(h, w), cfg.max_guided))
         if cfg.guide_features:
             t0 = time.perf_counter()
             pts.append(self._feature_peaks(pc, target, cfg.max_guided))
@@ -480,8 +344,8 @@ class Detector:
         k = min(5, sim.shape[1])
         score = np.sort(sim, axis=1)[:, -k:].mean(1).reshape(ht, wt)
         score = cv2.blur(score.astype(np.float32), (3, 3))
-        peaks = _peaks(score, max_n)
-        return np.array([[(c + 0.5) * st, (r + 0.5) * st] for r, c, _ in peaks]).reshape(-1, 2)
+        best = peaks(score, max_n)
+        return np.array([[(c + 0.5) * st, (r + 0.5) * st] for r, c, _ in best]).reshape(-1, 2)
 
     def _proposals(self, pc: Crop, target: np.ndarray, seconds: dict[str, float]) -> list[Proposal]:
         cfg = self.config
@@ -518,7 +382,7 @@ class Detector:
             return None
         old_area = max(float(prop.mask.sum()), 1.0)
         bw, bh = prop.box[2] - prop.box[0], prop.box[3] - prop.box[1]
-        seeds = _clusters(pts, np.ones(len(pts)), 0.15 * max(bw, bh), 6)
+        seeds = clusters(pts, np.ones(len(pts)), 0.15 * max(bw, bh), 6)
         if len(seeds) < 2:
             return None
         new = self.models.segmenter.segment(target, points=seeds, multimask=False)
@@ -670,17 +534,3 @@ class Detector:
             det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "
                           f"< {cfg.min_criterion:g}")
         return det
-
-
-def proposals_box_recall(proposals: list[Proposal], box: np.ndarray, iou: float = 0.5) -> bool:
-    """True when some proposal's box overlaps ``box`` with IoU above ``iou`` (benchmark helper)."""
-    for p in proposals:
-        b = p.box
-        x0, y0 = max(b[0], box[0]), max(b[1], box[1])
-        x1, y1 = min(b[2], box[2]), min(b[3], box[3])
-        inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-        u = (b[2] - b[0]) * (b[3] - b[1]) + (box[2] - box[0]) * (box[3] - box[1]) - inter
-        if u > 0 and inter / u > iou:
-            return True
-    return False
-

@@ -63,12 +63,6 @@ class Matches:
     def __len__(self) -> int:
         return len(self.kpts0)
 
-    def subset(self, keep: np.ndarray) -> "Matches":
-        return Matches(self.kpts0[keep], self.kpts1[keep], self.confidence[keep], self.rotation)
-
-    def swapped(self) -> "Matches":
-        return Matches(self.kpts1, self.kpts0, self.confidence, (-self.rotation) % 360.0)
-
     @staticmethod
     def empty() -> "Matches":
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,)))

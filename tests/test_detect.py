@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from popesfm.detect import DetectConfig, Detector, _clusters, _peaks
+from popesfm.detect import DetectConfig, Detector
+from popesfm.guides import clusters, colour_peaks, peaks
 
 SCENE_VIEWS, SCENE_SEED = 12, 5  # views 30 deg apart; the prompt half-way between views 0 and 1
 
@@ -55,12 +56,12 @@ def test_clusters_and_peaks():
     b = rng.normal([300, 200], 3, (10, 2))
     noise = rng.uniform(0, 400, (5, 2))
     pts = np.concatenate([a, b, noise])
-    c = _clusters(pts, np.ones(len(pts)), radius=15, max_n=2)
+    c = clusters(pts, np.ones(len(pts)), radius=15, max_n=2)
     assert len(c) == 2
     assert np.linalg.norm(c[0] - [100, 100]) < 10 and np.linalg.norm(c[1] - [300, 200]) < 10
     heat = np.zeros((20, 30))
     heat[5, 7], heat[15, 20] = 2.0, 1.0
-    pk = _peaks(heat, 2)
+    pk = peaks(heat, 2)
     assert [(r, c) for r, c, _ in pk] == [(5, 7), (15, 20)]
 
 
@@ -138,7 +139,7 @@ def _disc(shape, centre, radius):
 
 
 def test_subject_score_prefers_the_whole_central_object():
-    from popesfm.detect import subject_score
+    from popesfm.subject import subject_score
 
     shape = (240, 320)
     whole = _disc(shape, (160, 120), 60)  # the object, in the middle of the photo
@@ -255,7 +256,7 @@ def test_bad_select_is_a_one_line_error():
 
 
 def test_the_ground_around_the_object_is_not_the_subject():
-    from popesfm.detect import choose_subject
+    from popesfm.subject import choose_subject
 
     shape = (240, 320)
     obj = _disc(shape, (170, 130), 40)
@@ -351,7 +352,6 @@ def test_spread_colour_peaks_reach_a_small_region_beside_a_large_one():
     """The colour guide's maxima sit where the back-projection is densest: on a large region of one prompt
     colour (lego's base plate) all of them, so SAM gets no point on the object's other colour unless the
     peaks are also spread (``detect.guide_colour_spread``)."""
-    from popesfm.detect import _colour_peaks
 
     t = np.full((400, 400, 3), 255, np.uint8)
     t[250:370, 30:150] = (200, 180, 120)  # the plate colour, a large region
@@ -363,8 +363,8 @@ def test_spread_colour_peaks_reach_a_small_region_beside_a_large_one():
     def in_small(pk):
         return int(((pk[:, 0] > 310) & (pk[:, 0] < 360) & (pk[:, 1] > 30) & (pk[:, 1] < 80)).sum())
 
-    near = _colour_peaks(p, None, t, 8)
-    spread = _colour_peaks(p, None, t, 8, spread=True)
+    near = colour_peaks(p, None, t, 8)
+    spread = colour_peaks(p, None, t, 8, spread=True)
     assert len(near) == 8 and in_small(near) == 0
     assert in_small(spread) >= 1 and len(spread) > 8
     assert {tuple(q) for q in near} <= {tuple(q) for q in spread}  # the near peaks are kept
