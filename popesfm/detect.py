@@ -375,9 +375,8 @@ class Detector:
         """
         cfg = self.config
         conf = m.confidence >= sig
-        if conf.sum() < 8:
-            conf = np.argsort(-m.confidence)[: min(len(m), 32)]
-        pts = crop.to_full(m.kpts1[conf])
+        sel: np.ndarray = conf if conf.sum() >= 8 else np.argsort(-m.confidence)[: min(len(m), 32)]
+        pts = crop.to_full(m.kpts1[sel])
         if len(pts) < 4:
             return None
         old_area = max(float(prop.mask.sum()), 1.0)
@@ -460,8 +459,9 @@ class Detector:
                                                                [p.box for p in props]), np.float32)
         glob = emb @ q
         seconds["retrieve"] = time.perf_counter() - t0
-        rows = [{"box": [float(v) for v in p.box], "score": float(p.score), "global": float(g), "criterion": None,
-                 "num_matches": None} for p, g in zip(props, glob)]
+        rows: list[dict[str, Any]] = [
+            {"box": [float(v) for v in p.box], "score": float(p.score), "global": float(g), "criterion": None,
+             "num_matches": None} for p, g in zip(props, glob)]
         crops: dict[int, Crop] = {}
 
         def crop(i: int) -> Crop:

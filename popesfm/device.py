@@ -7,7 +7,8 @@ import os
 
 @functools.lru_cache(maxsize=None)
 def get_device(requested: str | None = None) -> str:
-    """Return ``"cuda"`` when a GPU is usable (unless ``requested``/``POPESFM_DEVICE`` says otherwise), else ``"cpu"``."""
+    """Return ``"cuda"`` when a GPU is usable (unless ``requested`` / ``POPESFM_DEVICE`` says otherwise), else
+    ``"cpu"``."""
     import torch
 
     req = requested or os.environ.get("POPESFM_DEVICE") or "auto"

@@ -22,7 +22,7 @@ def clusters(pts: np.ndarray, weights: np.ndarray, radius: float, max_n: int) ->
     d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
     near = d2 <= radius ** 2
     alive = np.ones(len(pts), bool)
-    out = []
+    out: list[np.ndarray] = []
     while alive.any() and len(out) < max_n:
         dens = (near[:, alive] * weights[alive][None]).sum(1)
         dens[~alive] = -1
@@ -75,7 +75,7 @@ def colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray
         return np.zeros((0, 2))
     ratio = np.minimum(ratio, np.percentile(ratio[fg > 0], 95))
     ratio = (ratio / max(float(ratio.max()), 1e-12) * 255).astype(np.float32)
-    bp = cv2.calcBackProject([ht], [0, 1], ratio, ranges, 1).astype(np.float32)
+    bp: np.ndarray = cv2.calcBackProject([ht], [0, 1], ratio, ranges, 1).astype(np.float32)
     s = max(target.shape[:2]) / 40.0
     k = int(2 * s) | 1
     bp = cv2.GaussianBlur(bp, (k, k), s)

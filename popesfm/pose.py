@@ -10,8 +10,8 @@ Pipeline: :class:`popesfm.detect.Detector` finds the object in the target (propo
 retrieval -> re-rank by confident matches), then :func:`popesfm.geometry.twoview.relative_pose` estimates
 the relative pose from the winning crop's matches in the crops' pixels with the crops' K (the prompt
 resized to ``detect.prompt_size``, the target crop of ``detect.crop_size``); the matches are reported in
-each image's own pixels (the prompt as given, the full target).  Whatever goes wrong (unreadable image, bad K, no proposal,
-too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
+each image's own pixels (the prompt as given, the full target).  Whatever goes wrong (unreadable image, bad
+K, no proposal, too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
 missing model weight (:class:`popesfm.models.weights.MissingWeightsError`, raised by :func:`load_models`).
 """
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _default_models() -> ModelConfig:
 # Calibrated failure of the pose task (pipelines/lmo.py on an LM-O pair draw disjoint from the benchmark's;
 # docs/benchmarks.md): a pose is claimed only with >= 25 inliers and a rotation that moves by <= 5 deg
 # (median) when 20 % of the matches are left out; otherwise "failed" with the reason.
-POSE_TWOVIEW = dict(min_inliers=25, bootstrap=6, bootstrap_fraction=0.8, max_rot_spread_deg=5.0)
+POSE_TWOVIEW: dict[str, Any] = dict(min_inliers=25, bootstrap=6, bootstrap_fraction=0.8, max_rot_spread_deg=5.0)
 
 
 @dataclass
@@ -224,6 +224,7 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
 
     if not det.ok:
         return out("failed", det.reason)
+    assert det.prompt_crop is not None and det.crop is not None  # an ok detection has both
     m = det.matches if det.matches is not None else Matches.empty()
     # The pose is estimated in the matching crops' pixels with the crops' K (a crop does not change the
     # camera's pose): both sides then have similar scales and ``twoview.max_error_px`` means crop pixels.
@@ -239,7 +240,7 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     res.num_inliers = tv.num_inliers
     res.model = tv.model
     res.R, res.t = tv.R, tv.t
-    if tv.R is not None and cfg.object_size is not None and det.box is not None:
+    if tv.R is not None and tv.t is not None and cfg.object_size is not None and det.box is not None:
         pbox = _prompt_box(det.prompt_crop)
         if pbox is not None:
             try:
@@ -317,7 +318,7 @@ def estimate_pose_batch(pairs: Sequence[dict[str, Any]], config: PoseConfig | No
     models = models or load_models(cfg)
     detector = Detector(models, cfg.detect)
     results: list[PoseResult] = []
-    bar = task = None
+    bar = None
     if progress is True:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn

@@ -77,7 +77,7 @@ class Crop:
     """
 
     image: np.ndarray
-    K: np.ndarray
+    K: np.ndarray | None  # None when the full image's K was not given
     box: np.ndarray
     scale: np.ndarray  # (2,) sx, sy
     mask: np.ndarray | None = None

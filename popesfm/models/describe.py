@@ -93,7 +93,7 @@ def crop_box(image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
-        if mo is not None:
+        if mask is not None and mo is not None:
             mo[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = mask[sy0:sy1, sx0:sx1]
     return out, mo
 
@@ -121,7 +121,8 @@ def _check(images: Sequence[np.ndarray], masks) -> list[np.ndarray | None]:
 def _resize_long(image: np.ndarray, mask: np.ndarray | None, size: int, multiple: int = 1):
     h, w = image.shape[:2]
     s = size / max(h, w)
-    nh, nw = max(multiple, int(round(h * s / multiple)) * multiple), max(multiple, int(round(w * s / multiple)) * multiple)
+    nh = max(multiple, int(round(h * s / multiple)) * multiple)
+    nw = max(multiple, int(round(w * s / multiple)) * multiple)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     im = cv2.resize(image, (nw, nh), interpolation=interp)
     m = None if mask is None else cv2.resize(mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
@@ -139,6 +140,7 @@ class _RegionsByCrops:
         n = len(masks) if masks is not None else len(boxes or [])
         for i in range(n):
             m = None if masks is None else masks[i]
+            b: np.ndarray | None
             if boxes is not None:
                 b = boxes[i]
             elif m is not None:  # the mask's box; an empty mask stands for the whole image
@@ -481,7 +483,7 @@ def build_descriptor(name: str | None = None, config: Any = None, segmenter: Any
     if config.weights:
         _weights.set_explicit(config.weights)
     device = get_device(config.device)
-    built = []
+    built: list[Any] = []
     for p in parts:
         if p == "color":
             built.append(ColorTextureDescriptor(params))
@@ -512,9 +514,10 @@ def available_backends() -> list[dict]:
         if not keys:
             source = "no weights needed"
         elif ok:
-            source = "; ".join(f"{h[0]}: {h[1]}" for h in hits)
+            source = "; ".join(f"{h[0]}: {h[1]}" for h in hits if h is not None)
         else:
-            source = "weights missing: " + "; ".join(_weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None)
+            source = "weights missing: " + "; ".join(
+                _weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None)
         rows.append({"kind": "descriptor", "name": name, "default": name == DEFAULT_DESCRIPTOR, "weights": keys,
                      "available": ok, "source": source, "description": desc})
     return rows

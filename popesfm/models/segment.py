@@ -15,7 +15,8 @@ embedding cached (keyed by a hash of the pixels), prompts are decoded in batches
 use our own grid generator (filtering on the decoder's low-resolution logits, box NMS, and upsampling
 only the masks that survive), which is cheaper on a CPU than the reference ``SamAutomaticMaskGenerator``
 (it upsamples every candidate mask to full resolution). Defaults and their LM-O recall / cost:
-docs/benchmarks.md, "Segmentation proposals".
+docs/benchmarks.md, "Segmentation proposals".  MobileSAM's encoder runs through the cheaper TinyViT
+variants of :mod:`popesfm.models.tinyvit` (a smaller canvas, or the stem run only over the image).
 
 Coordinates: points and boxes are in COLMAP pixel coordinates (top-left image corner = (0, 0), centre of
 the top-left pixel = (0.5, 0.5)); SAM itself expects pixel indices (centres at integers) and the

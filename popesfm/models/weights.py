@@ -100,7 +100,8 @@ _explicit: dict[str, str] = {}
 
 
 def set_explicit(paths: dict[str, str] | None) -> None:
-    """Register explicit weight paths (``{"mobilesam": "/path/mobile_sam.pt", ...}``); keys are registry keys or model names."""
+    """Register explicit weight paths (``{"mobilesam": "/path/mobile_sam.pt", ...}``); keys are registry keys or
+    model names."""
     _explicit.clear()
     for k, v in (paths or {}).items():
         _explicit[k] = str(v)

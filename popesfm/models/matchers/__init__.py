@@ -66,8 +66,15 @@ file raises :class:`~popesfm.models.weights.MissingWeightsError`.  Models load l
 ``torch.inference_mode()``; on CUDA with ``ModelConfig.half`` the DISK, ALIKED, LightGlue and LoFTR networks
 run under float16 autocast (XFeat stays in float32).
 """
-from .base import (BackendInfo, BaseMatcher, Matcher, MatcherConfig, clear_model_cache, resize_for_matching,
-                   rotation_canvas)
+from .base import (
+    BackendInfo,
+    BaseMatcher,
+    Matcher,
+    MatcherConfig,
+    clear_model_cache,
+    resize_for_matching,
+    rotation_canvas,
+)
 from .registry import BACKENDS, available_backends, build_matcher
 
 __all__ = [

@@ -143,7 +143,7 @@ def inside_mask(mask: np.ndarray | None, pts: np.ndarray, shape: tuple[int, ...]
     """(N,) bool: COLMAP points ``pts`` fall on a True pixel of ``mask`` (without a mask: inside ``shape``)."""
     if mask is None and shape is None:
         return np.ones(len(pts), dtype=bool)
-    h, w = (mask.shape if mask is not None else shape)[:2]
+    h, w = (mask.shape if mask is not None else shape)[:2]  # type: ignore[index]  # one of them is given
     pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
     fin = np.isfinite(pts).all(axis=1)
     ij = np.zeros((len(pts), 2), dtype=np.int64)
@@ -209,8 +209,8 @@ def rotate_image(image: np.ndarray, mask: np.ndarray | None, angle: float, divis
     A, (cw, ch) = rotation_canvas(image.shape, angle, divisor)
     img = cv2.warpAffine(image, A, (cw, ch), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     # where the image is: its own mask (or all of it), rotated with the same map
-    m = np.ones(image.shape[:2], np.uint8) if mask is None else np.asarray(mask).astype(np.uint8)
-    m = cv2.warpAffine(m, A, (cw, ch), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+    m8 = np.ones(image.shape[:2], np.uint8) if mask is None else np.asarray(mask).astype(np.uint8)
+    m = cv2.warpAffine(m8, A, (cw, ch), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
     return img, m, A, (cw, ch)
 
 

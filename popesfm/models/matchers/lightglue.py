@@ -158,7 +158,10 @@ class LightGlueMatcher(BaseMatcher):
         # image1's side: its upright keypoints at their positions in the turned canvas (LightGlue's geometry)
         return self._glue(kn0, d0, image0.shape[1::-1], kc0, pr1, d1, wh1, kc1)
 
-    keypoints_best_first = True  # the extractor returns its keypoints strongest first (else in image order)
+    @property
+    def keypoints_best_first(self) -> bool:
+        """Whether the extractor returns its keypoints strongest first (else in image order)."""
+        return True
 
     def _score_subset(self, n: int):
         """Indices of the ``ROTATION_SCORE_KEYPOINTS`` keypoints that score a rotation: the strongest when the
@@ -206,7 +209,10 @@ class DiskLightGlue(LightGlueMatcher):
                        max_keypoints=2048, filter_threshold=0.1, detection_threshold=0.0)
     features = "disk"
     lightglue_key = "lightglue-disk/lightglue"
-    keypoints_best_first = False  # kornia's heatmap_to_keypoints: image (raster) order
+
+    @property
+    def keypoints_best_first(self) -> bool:  # kornia's heatmap_to_keypoints: image (raster) order
+        return False
 
     def _extract(self, image, mask):
         import torch

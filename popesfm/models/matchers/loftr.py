@@ -15,7 +15,7 @@ from .base import BackendInfo, BaseMatcher
 def _loftr_config(variant: str) -> dict:
     from kornia.feature.loftr.loftr import default_cfg
 
-    cfg = copy.deepcopy(default_cfg)
+    cfg: dict = copy.deepcopy(default_cfg)
     if variant == "indoor":  # the loftr_indoor_ds_new checkpoint is trained with the fixed positional encoding
         cfg["coarse"]["temp_bug_fix"] = True
     return cfg

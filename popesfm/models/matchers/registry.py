@@ -38,8 +38,9 @@ def build_matcher(name: str | None = None, config: ModelConfig | None = None, **
     bad = sorted(set(overrides) - fields)
     if bad:
         raise ValueError(f"unknown matcher option(s) {bad}; known: {', '.join(sorted(fields))}")
-    if getattr(config, "max_keypoints", None) is not None:
-        overrides.setdefault("max_keypoints", int(config.max_keypoints))
+    budget = getattr(config, "max_keypoints", None)
+    if budget is not None:
+        overrides.setdefault("max_keypoints", int(budget))
     cfg = MatcherConfig(**overrides)
     if getattr(config, "weights", None):
         _weights.update_explicit(config.weights)
