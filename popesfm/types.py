@@ -39,7 +39,7 @@ class Matches:
 
     ``kpts0`` / ``kpts1`` are (N, 2) float64 in each image's own pixel coordinates (COLMAP convention,
     see the module docstring).  ``confidence`` is (N,) in [0, 1]; its meaning is documented per backend
-    (see :mod:`popesfm.models.match`).
+    (see :mod:`popesfm.models.matchers`).
     """
 
     kpts0: np.ndarray
@@ -63,12 +63,6 @@ class Matches:
     def __len__(self) -> int:
         return len(self.kpts0)
 
-    def subset(self, keep: np.ndarray) -> "Matches":
-        return Matches(self.kpts0[keep], self.kpts1[keep], self.confidence[keep], self.rotation)
-
-    def swapped(self) -> "Matches":
-        return Matches(self.kpts1, self.kpts0, self.confidence, (-self.rotation) % 360.0)
-
     @staticmethod
     def empty() -> "Matches":
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,)))
@@ -83,7 +77,7 @@ class Crop:
     """
 
     image: np.ndarray
-    K: np.ndarray
+    K: np.ndarray | None  # None when the full image's K was not given
     box: np.ndarray
     scale: np.ndarray  # (2,) sx, sy
     mask: np.ndarray | None = None

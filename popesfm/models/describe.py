@@ -31,6 +31,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 
+from ..crop import mask_box
 from . import weights as _weights
 
 
@@ -92,17 +93,9 @@ def crop_box(image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
         out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
-        if mo is not None:
+        if mask is not None and mo is not None:
             mo[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = mask[sy0:sy1, sx0:sx1]
     return out, mo
-
-
-def mask_box(mask: np.ndarray) -> np.ndarray:
-    ys = np.flatnonzero(mask.any(axis=1))
-    xs = np.flatnonzero(mask.any(axis=0))
-    if len(xs) == 0:
-        return np.array([0.0, 0.0, mask.shape[1], mask.shape[0]])
-    return np.array([xs[0], ys[0], xs[-1] + 1, ys[-1] + 1], dtype=np.float64)
 
 
 def _check(images: Sequence[np.ndarray], masks) -> list[np.ndarray | None]:
@@ -128,7 +121,8 @@ def _check(images: Sequence[np.ndarray], masks) -> list[np.ndarray | None]:
 def _resize_long(image: np.ndarray, mask: np.ndarray | None, size: int, multiple: int = 1):
     h, w = image.shape[:2]
     s = size / max(h, w)
-    nh, nw = max(multiple, int(round(h * s / multiple)) * multiple), max(multiple, int(round(w * s / multiple)) * multiple)
+    nh = max(multiple, int(round(h * s / multiple)) * multiple)
+    nw = max(multiple, int(round(w * s / multiple)) * multiple)
     interp = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
     im = cv2.resize(image, (nw, nh), interpolation=interp)
     m = None if mask is None else cv2.resize(mask.astype(np.uint8), (nw, nh), interpolation=cv2.INTER_NEAREST) > 0
@@ -146,7 +140,15 @@ class _RegionsByCrops:
         n = len(masks) if masks is not None else len(boxes or [])
         for i in range(n):
             m = None if masks is None else masks[i]
-            b = boxes[i] if boxes is not None else (mask_box(m) if m is not None else None)
+            b: np.ndarray | None
+            if boxes is not None:
+                b = boxes[i]
+            elif m is not None:  # the mask's box; an empty mask stands for the whole image
+                b = mask_box(m)
+                if b is None:
+                    b = np.array([0.0, 0.0, m.shape[1], m.shape[0]])
+            else:
+                b = None
             if b is None:
                 raise ValueError("embed_regions needs a mask or a box per region")
             c, cm = crop_box(image, enlarge_box(b, self.params.crop_enlarge), m)
@@ -262,7 +264,7 @@ class SamPoolDescriptor:
         return l2n(np.stack(out)) if out else np.zeros((0, feats.shape[0]), np.float32)
 
     def _canvas(self, crop: np.ndarray, mask: np.ndarray | None):
-        from .segment import SAM_INPUT_SIZE
+        from ..config import SAM_INPUT_SIZE
 
         side = int(getattr(self.segmenter.params, "input_long_side", SAM_INPUT_SIZE))
         im, m = _resize_long(crop, mask, min(self.params.sam_crop_long_side, side))
@@ -300,7 +302,7 @@ def load_disk(device: str = "cpu", allow_download: bool = False):
             return _DISK_CACHE[key]
     from kornia.feature import DISK
 
-    from .segment import load_checked, load_state_dict_file
+    from .checkpoint import load_checked, load_state_dict_file
 
     sd = load_state_dict_file(path, "disk")
     sd = sd.get("extractor", sd)
@@ -359,7 +361,7 @@ def load_dinov2(device: str = "cpu", allow_download: bool = False, img_size: int
             return _DINO_CACHE[key]
     from timm.models.vision_transformer import checkpoint_filter_fn
 
-    from .segment import load_checked, load_state_dict_file
+    from .checkpoint import load_checked, load_state_dict_file
 
     model = build_dinov2_architecture(img_size)
     sd = load_state_dict_file(path, "dinov2")
@@ -481,7 +483,7 @@ def build_descriptor(name: str | None = None, config: Any = None, segmenter: Any
     if config.weights:
         _weights.set_explicit(config.weights)
     device = get_device(config.device)
-    built = []
+    built: list[Any] = []
     for p in parts:
         if p == "color":
             built.append(ColorTextureDescriptor(params))
@@ -512,9 +514,10 @@ def available_backends() -> list[dict]:
         if not keys:
             source = "no weights needed"
         elif ok:
-            source = "; ".join(f"{h[0]}: {h[1]}" for h in hits)
+            source = "; ".join(f"{h[0]}: {h[1]}" for h in hits if h is not None)
         else:
-            source = "weights missing: " + "; ".join(_weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None)
+            source = "weights missing: " + "; ".join(
+                _weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None)
         rows.append({"kind": "descriptor", "name": name, "default": name == DEFAULT_DESCRIPTOR, "weights": keys,
                      "available": ok, "source": source, "description": desc})
     return rows
