@@ -320,23 +320,19 @@ def estimate_pose_batch(pairs: Sequence[dict[str, Any]], config: PoseConfig | No
     results: list[PoseResult] = []
     bar = None
     if progress is True:
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+        from .progress import CountBar
 
-        bar = Progress(TextColumn("pose"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                       console=Console(stderr=True), transient=True)
-        task = bar.add_task("pose", total=len(pairs))
-        bar.start()
+        bar = CountBar(len(pairs), "pose", unit="pairs")
     try:
         for i, p in enumerate(pairs):
             results.append(_batch_pair(p, cfg, models, detector))
             if bar is not None:
-                bar.advance(task)
+                bar.update()
             elif callable(progress):
                 progress(i + 1, len(pairs))
     finally:
         if bar is not None:
-            bar.stop()
+            bar.close()
     return results
 
 

@@ -63,8 +63,8 @@ class ProgressObserver:
 
 
 class CountBar:
-    """A rich bar on stderr counting ``total`` steps (e.g. ``popesfm pose-batch``'s pairs), cleared when closed;
-    :meth:`update` and :meth:`close` as tqdm's, so a loop that counts with it reads the same."""
+    """A rich bar on stderr counting ``total`` steps (e.g. the pairs of ``estimate_pose_batch``), cleared when
+    closed."""
 
     def __init__(self, total: int, description: str, unit: str = ""):
         from rich.console import Console
