@@ -62,7 +62,8 @@ def main() -> None:
     from popesfm.crop import mask_box
     from popesfm.eval.metrics import relative_pose
     from popesfm.geometry.twoview import relative_pose as estimate_relative_pose
-    from popesfm.geometry.twoview import rotation_angle_deg, sampson_error
+    from popesfm.geometry.epipolar import sampson_error
+    from popesfm.geometry.rotations import rotation_angle_deg
     from popesfm.models.match import build_matcher
     from popesfm.sfm.mapper import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from popesfm.geometry.twoview import (TwoViewConfig, relative_pose, rotation_angle_deg, sampson_error,
-                                      scale_from_box, triangulate)
+from popesfm.geometry.epipolar import sampson_error, triangulate
+from popesfm.geometry.rotations import rotation_difference_deg
+from popesfm.geometry.twoview import TwoViewConfig, relative_pose, scale_from_box
 
 K0 = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
 K1 = np.array([[620.0, 0, 330], [0, 610, 250], [0, 0, 1]])
@@ -41,7 +42,7 @@ def test_exact_geometry(estimator):
     res = relative_pose(p0, p1, K0, K1, TwoViewConfig(estimator=estimator))
     assert res.ok, res.reason
     assert res.model == "essential"
-    assert rotation_angle_deg(res.R.T @ R) < 0.05
+    assert rotation_difference_deg(res.R, R) < 0.05
     assert _terr(res.t, t) < 0.1
     assert res.t @ t > 0  # sign fixed by the cheirality check
     assert abs(np.linalg.norm(res.t) - 1) < 1e-9
@@ -54,7 +55,7 @@ def test_noise_and_outliers(estimator):
     p0, p1, R, t = _scene(rng, 15, [1.0, -0.2, 0.2], noise=0.5, outliers=0.3)
     res = relative_pose(p0, p1, K0, K1, TwoViewConfig(estimator=estimator))
     assert res.ok, res.reason
-    assert rotation_angle_deg(res.R.T @ R) < 1.0
+    assert rotation_difference_deg(res.R, R) < 1.0
     assert _terr(res.t, t) < 3.0
     # the outliers (first 30 %) are rejected, the inliers kept
     assert res.inlier_mask[:90].mean() < 0.1
@@ -69,7 +70,7 @@ def test_pure_rotation_uses_rotation_model():
     assert res.ok, res.reason
     assert res.model == "rotation"
     assert np.allclose(res.t, 0)
-    assert rotation_angle_deg(res.R.T @ R) < 0.3
+    assert rotation_difference_deg(res.R, R) < 0.3
     assert res.tri_angle_deg < 1.0 or res.support["rotation"] >= 0.9 * res.support["essential"]
 
 
@@ -139,7 +140,7 @@ def test_degenerate_inputs_never_raise():
     p0[:5] = np.nan  # non-finite correspondences are ignored, the mask still covers all of them
     res = relative_pose(p0, p1, K0, K1)
     assert res.ok and res.inlier_mask.shape == (60,) and not res.inlier_mask[:5].any()
-    assert rotation_angle_deg(res.R.T @ R) < 0.5
+    assert rotation_difference_deg(res.R, R) < 0.5
     # all points identical, or all on one line: a failed status, no exception
     same = np.tile([[320.0, 240.0]], (30, 1))
     assert relative_pose(same, same, K0, K1).status in ("ok", "failed")
@@ -157,7 +158,7 @@ def test_bootstrap_spread_flags_unstable_poses():
     res = relative_pose(p0, p1, K0, K1, cfg)
     assert res.ok, res.reason
     assert res.rot_spread_deg is not None and res.rot_spread_deg < 0.5
-    assert rotation_angle_deg(res.R.T @ R) < 1.0
+    assert rotation_difference_deg(res.R, R) < 1.0
     # pure noise: whatever RANSAC finds changes from subset to subset
     q0 = rng.uniform([0, 0], [640, 480], (120, 2))
     q1 = rng.uniform([0, 0], [640, 480], (120, 2))

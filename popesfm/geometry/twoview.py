@@ -25,21 +25,30 @@ an ill-conditioned rotation) instead of a wrong pose.
 from __future__ import annotations
 
 import math
-
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from .epipolar import (
+    bearings,
+    mean_focal,
+    normalized_points,
+    sampson_error,
+    sampson_residual,
+    skew,
+    triangulate,
+)
+from .rotation_model import fit_rotation_model
+from .rotations import rotation_difference_deg
+
 __all__ = [
     "TwoViewConfig",
     "TwoViewResult",
+    "fundamental_inliers",
     "relative_pose",
-    "triangulate",
     "scale_from_box",
-    "sampson_error",
-    "rotation_angle_deg",
 ]
 
 
@@ -146,32 +155,6 @@ def fundamental_inliers(kpts0: np.ndarray, kpts1: np.ndarray, max_error: float =
     return 0 if inl is None else int(inl.sum())
 
 
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle (degrees) of a rotation matrix."""
-    c = (np.trace(np.asarray(R, dtype=np.float64)) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _normalise(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixel (COLMAP convention) -> normalised image coordinates (N, 2)."""
-    Kinv = np.linalg.inv(K)
-    h = np.c_[pts, np.ones(len(pts))] @ Kinv.T
-    return h[:, :2] / h[:, 2:3]
-
-
-def _bearings(pts: np.ndarray, K: np.ndarray) -> np.ndarray:
-    n = np.c_[_normalise(pts, K), np.ones(len(pts))]
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
-
-
-def _mean_focal(K0: np.ndarray, K1: np.ndarray) -> float:
-    return float(np.sqrt(abs(K0[0, 0] * K0[1, 1] * K1[0, 0] * K1[1, 1])) ** 0.5)
-
-
 def _camera(K: np.ndarray, size: tuple[int, int] | None):
     import pycolmap
 
@@ -179,81 +162,6 @@ def _camera(K: np.ndarray, size: tuple[int, int] | None):
     if size is None:
         size = (max(int(round(2 * abs(cx))), 1), max(int(round(2 * abs(cy))), 1))
     return pycolmap.Camera(model="PINHOLE", width=int(size[0]), height=int(size[1]), params=[fx, fy, cx, cy])
-
-
-def sampson_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                  R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Sampson distance (pixels, scaled by the mean focal length) of each correspondence to the epipolar
-    geometry of ``X_1 = R X_0 + t``; for ``t = 0`` the one-sided reprojection error of the rotation model."""
-    kpts0 = np.asarray(kpts0, np.float64)
-    kpts1 = np.asarray(kpts1, np.float64)
-    if np.linalg.norm(t) < 1e-12:
-        return _rotation_error(R, kpts0, kpts1, K0, K1)
-    x0 = np.c_[_normalise(kpts0, K0), np.ones(len(kpts0))]
-    x1 = np.c_[_normalise(kpts1, K1), np.ones(len(kpts1))]
-    E = _skew(np.asarray(t, np.float64) / np.linalg.norm(t)) @ R
-    return _sampson(E, x0, x1) * _mean_focal(K0, K1)
-
-
-def _sampson(E: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    Ex0 = x0 @ E.T
-    Etx1 = x1 @ E
-    num = np.sum(x1 * Ex0, axis=1)
-    den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
-    return np.abs(num) / np.sqrt(np.maximum(den, 1e-30))
-
-
-def _rotation_error(R: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray) -> np.ndarray:
-    """Reprojection error (pixels in image 1) of the rotation-only model ``x_1 ~ K_1 R K_0^-1 x_0``."""
-    b0 = _bearings(kpts0, K0)
-    p = (b0 @ R.T) @ K1.T
-    z = p[:, 2]
-    err = np.full(len(kpts0), np.inf)
-    ok = z > 1e-9
-    err[ok] = np.linalg.norm(p[ok, :2] / z[ok, None] - kpts1[ok], axis=1)
-    return err
-
-
-def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Linear (DLT) triangulation for the pose ``X_1 = R X_0 + t``.
-
-    Returns ``(X0, tri_angle_deg, valid)``: points in camera-0 coordinates (N, 3), the triangulation angle
-    of each point (degrees, between the rays from the two camera centres) and whether the point lies in
-    front of both cameras.
-    """
-    kpts0 = np.asarray(kpts0, np.float64)
-    kpts1 = np.asarray(kpts1, np.float64)
-    n = len(kpts0)
-    if n == 0:
-        return np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
-    P0 = np.c_[np.eye(3), np.zeros(3)]
-    P1 = np.c_[R, np.asarray(t, np.float64).reshape(3)]
-    x0 = _normalise(kpts0, K0)
-    x1 = _normalise(kpts1, K1)
-    A = np.stack([
-        x0[:, 0:1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
-        x1[:, 0:1] * P1[2] - P1[0], x1[:, 1:2] * P1[2] - P1[1],
-    ], axis=1)  # (N, 4, 4)
-    finite = np.all(np.isfinite(A), axis=(1, 2))
-    Xh = np.zeros((n, 4))
-    if finite.any():
-        try:
-            _, _, Vt = np.linalg.svd(A[finite])
-            Xh[finite] = Vt[:, -1, :]
-        except np.linalg.LinAlgError:
-            finite[:] = False
-    w = Xh[:, 3]
-    w = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    X0 = Xh[:, :3] / w[:, None]
-    X1 = X0 @ R.T + np.asarray(t, np.float64).reshape(3)
-    valid = finite & (X0[:, 2] > 0) & (X1[:, 2] > 0) & (np.abs(Xh[:, 3]) > 1e-12)
-    C1 = -R.T @ np.asarray(t, np.float64).reshape(3)
-    r0 = X0
-    r1 = X0 - C1
-    cosang = np.sum(r0 * r1, axis=1) / np.maximum(np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1), 1e-30)
-    ang = np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
-    return X0, ang, valid
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -282,9 +190,9 @@ def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndar
     elif cfg.estimator in ("magsac", "ransac"):
         import cv2
 
-        f = _mean_focal(K0, K1)
-        n0 = _normalise(kpts0, K0)
-        n1 = _normalise(kpts1, K1)
+        f = mean_focal(K0, K1)
+        n0 = normalized_points(kpts0, K0)
+        n1 = normalized_points(kpts1, K1)
         method = cv2.USAC_MAGSAC if cfg.estimator == "magsac" else cv2.RANSAC
         cv2.setRNGSeed(int(cfg.seed))
         E, m = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=float(cfg.confidence),
@@ -320,57 +228,6 @@ def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndar
     return R, t, mask
 
 
-def _kabsch_batch(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
-    """Rotations R (M, 3, 3) minimising sum ||R b0 - b1||^2 for batches b0, b1 (M, k, 3)."""
-    M = np.einsum("mki,mkj->mij", b1, b0)
-    U, _, Vt = np.linalg.svd(M)
-    d = np.sign(np.linalg.det(U @ Vt))
-    D = np.tile(np.eye(3), (len(M), 1, 1))
-    D[:, 2, 2] = d
-    return U @ D @ Vt
-
-
-def _rotation_model(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    """Rotation-only model ``x_1 ~ K_1 R K_0^-1 x_0``: 2-point RANSAC + Kabsch, local optimisation."""
-    n = len(kpts0)
-    if n < 2:
-        return None
-    rng = np.random.default_rng(cfg.seed)
-    b0 = _bearings(kpts0, K0)
-    b1 = _bearings(kpts1, K1)
-    num = int(min(max(cfg.min_iters, 200), 2000))
-    i = rng.integers(0, n, size=(num, 2))
-    i = i[i[:, 0] != i[:, 1]]
-    if len(i) == 0:
-        return None
-    Rs = _kabsch_batch(b0[i], b1[i])
-    # score all hypotheses (reprojection into image 1)
-    best, best_n = None, -1
-    for chunk in np.array_split(np.arange(len(Rs)), max(1, len(Rs) // 256)):
-        p = np.einsum("mij,nj->mni", Rs[chunk], b0) @ K1.T
-        z = p[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.linalg.norm(p[..., :2] / z[..., None] - kpts1[None], axis=2)
-        err[z <= 1e-9] = np.inf
-        cnt = (err <= cfg.max_error_px).sum(axis=1)
-        j = int(np.argmax(cnt))
-        if cnt[j] > best_n:
-            best_n, best = int(cnt[j]), Rs[chunk][j]
-    if best is None:
-        return None
-    R = best
-    mask = _rotation_error(R, kpts0, kpts1, K0, K1) <= cfg.max_error_px
-    for _ in range(5):  # local optimisation: refit on the inliers until the set is stable
-        if mask.sum() < 2:
-            break
-        R = _kabsch_batch(b0[mask][None], b1[mask][None])[0]
-        new = _rotation_error(R, kpts0, kpts1, K0, K1) <= cfg.max_error_px
-        if np.array_equal(new, mask):
-            break
-        mask = new
-    return R, mask
-
-
 def _homography_pose(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int] | None:
     """(R, t_unit, Sampson-inlier mask of that pose, homography inliers) from a plane-induced homography."""
     import pycolmap
@@ -384,7 +241,7 @@ def _homography_pose(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarr
         return None
     try:
         dec = pycolmap.pose_from_homography_matrix(
-            np.asarray(res["H"], np.float64), K0, K1, _bearings(kpts0[hmask], K0), _bearings(kpts1[hmask], K1))
+            np.asarray(res["H"], np.float64), K0, K1, bearings(kpts0[hmask], K0), bearings(kpts1[hmask], K1))
     except Exception:  # pragma: no cover
         return None
     pose = dec.get("cam2_from_cam1") if isinstance(dec, dict) else None
@@ -430,19 +287,14 @@ def _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, max_error_px: float) -> fl
     def resid(params: np.ndarray) -> np.ndarray:
         Rp = _exp_so3(params[:3]) @ R
         if rotation_only:
-            b0 = _bearings(p0, K0)
+            b0 = bearings(p0, K0)
             p = (b0 @ Rp.T) @ K1.T
             return (p[:, :2] / p[:, 2:3] - p1).ravel()
         tp = t + params[3] * u + params[4] * v
         tp = tp / np.linalg.norm(tp)
-        x0 = np.c_[_normalise(p0, K0), np.ones(len(p0))]
-        x1 = np.c_[_normalise(p1, K1), np.ones(len(p1))]
-        E = _skew(tp) @ Rp
-        Ex0 = x0 @ E.T
-        Etx1 = x1 @ E
-        num = np.sum(x1 * Ex0, axis=1)
-        den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
-        return num / np.sqrt(np.maximum(den, 1e-30)) * _mean_focal(K0, K1)
+        x0 = np.c_[normalized_points(p0, K0), np.ones(len(p0))]
+        x1 = np.c_[normalized_points(p1, K1), np.ones(len(p1))]
+        return sampson_residual(skew(tp) @ Rp, x0, x1) * mean_focal(K0, K1)
 
     k = 3 if rotation_only else 5
     r0 = resid(np.zeros(k))
@@ -543,7 +395,7 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         model, R, t, mask = "essential", R_e, t_e, m_e
 
     if cfg.detect_degenerate:
-        rot = _guard(lambda: _rotation_model(kpts0, kpts1, K0, K1, cfg))
+        rot = _guard(lambda: fit_rotation_model(kpts0, kpts1, K0, K1, cfg.max_error_px, cfg.min_iters, cfg.seed))
         if rot is not None:
             support["rotation"] = int(rot[1].sum())
             n_e, n_r = support["essential"], support["rotation"]
@@ -602,7 +454,7 @@ def _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg: TwoViewConfig, image_sizes) 
         idx = rng.choice(n, size=max(5, int(round(cfg.bootstrap_fraction * n))), replace=False)
         sub_cfg.seed = cfg.seed + b + 1
         r = relative_pose(kpts0[idx], kpts1[idx], K0, K1, sub_cfg, image_sizes)
-        spreads.append(rotation_angle_deg(r.R.T @ R) if r.R is not None else 180.0)
+        spreads.append(rotation_difference_deg(r.R, R) if r.R is not None else 180.0)
     return float(np.median(spreads))
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry.twoview import _sampson, _skew
+from ..geometry.epipolar import essential_from_pose, sampson_distance
 
 
 @dataclass
@@ -93,7 +93,7 @@ def _agreeing(camera_a, camera_b, kpts_a: np.ndarray, kpts_b: np.ndarray, R: np.
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.linalg.norm(p[:, :2] / p[:, 2:3] - xb[:, :2], axis=1)
         return (p[:, 2] > 1e-9) & (err < thr)
-    return _sampson(_skew(np.asarray(t, np.float64) / norm) @ R, xa, xb) < thr
+    return sampson_distance(essential_from_pose(R, t), xa, xb) < thr
 
 
 def pair_support(rec, pairs: list[VerifiedPair], max_error: float, exclude: Collection[int] = frozenset()
