@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry.rotations import rotation_difference_deg
+
 FAILURE_DEG = 90.0
 """Error (degrees) given to a failed estimate, as in the POPE evaluation."""
 
@@ -39,15 +41,14 @@ Pose = tuple[np.ndarray, np.ndarray]  # (R (3, 3), t (3,)), cam_from_world
 # Basic angles
 # ---------------------------------------------------------------------------------------------------
 def rotation_error(R_pred: np.ndarray, R_gt: np.ndarray) -> float:
-    """Geodesic angle (degrees) between two rotations: ``arccos((trace(R_pred^T R_gt) - 1) / 2)``.
+    """Geodesic angle (degrees, 0 to 180) between two rotations: the angle of ``R_pred^T R_gt``.
 
     Both are 3x3 rotation matrices in the same convention (e.g. both ``cam_from_world`` or both relative
-    rotations ``X_b = R X_a + t``).  The cosine is clipped to [-1, 1] so that round-off never gives NaN.
+    rotations ``X_b = R X_a + t``).  Computed by :func:`popesfm.geometry.rotations.rotation_difference_deg`
+    (numerically stable near 0 and 180 degrees; never NaN for a slightly non-orthonormal input).
     """
-    R_pred = np.asarray(R_pred, dtype=np.float64).reshape(3, 3)
-    R_gt = np.asarray(R_gt, dtype=np.float64).reshape(3, 3)
-    cos = (np.trace(R_pred.T @ R_gt) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return rotation_difference_deg(np.asarray(R_pred, dtype=np.float64).reshape(3, 3),
+                                   np.asarray(R_gt, dtype=np.float64).reshape(3, 3))
 
 
 def vector_angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -267,33 +268,33 @@ def camera_centers(poses: Sequence[Pose]) -> np.ndarray:
 
 
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991).
+    """Least-squares similarity ``dst ~ s R src + t`` (Umeyama 1991, by ``pycolmap.estimate_sim3d``).
 
     ``src``, ``dst``: (N, 3) corresponding points (e.g. predicted and GT camera centres), N >= 3 and not
     all collinear for a unique rotation.  Returns ``(s, R, t)`` with R a proper rotation (det +1); with
-    ``with_scale=False`` s is fixed to 1 (SE(3) alignment).
+    ``with_scale=False`` s is fixed to 1 (SE(3) alignment, ``pycolmap.estimate_rigid3d``).  Raises
+    ValueError for fewer than 3 points or a degenerate (identical or collinear) set.
     """
+    import pycolmap
+
     src = np.asarray(src, dtype=np.float64).reshape(-1, 3)
     dst = np.asarray(dst, dtype=np.float64).reshape(-1, 3)
     if len(src) != len(dst) or len(src) < 3:
         raise ValueError(f"umeyama_sim3 needs >= 3 corresponding points (got {len(src)} and {len(dst)})")
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    n = len(src)
-    cov = xd.T @ xs / n
-    U, D, Vt = np.linalg.svd(cov)
-    S = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        S[2, 2] = -1.0
-    R = U @ S @ Vt
-    var_s = float(np.sum(xs ** 2) / n)
+    if with_scale and not np.any(src != src[0]):
+        raise ValueError("umeyama_sim3: the source points are all identical")
     if with_scale:
-        if var_s == 0.0:
-            raise ValueError("umeyama_sim3: the source points are all identical")
-        s = float(np.trace(np.diag(D) @ S) / var_s)
+        sim = pycolmap.estimate_sim3d(src, dst)
+        if sim is None:
+            raise ValueError("umeyama_sim3: the points are degenerate (collinear)")
+        s = float(sim.scale)
     else:
+        sim = pycolmap.estimate_rigid3d(src, dst)
+        if sim is None:
+            raise ValueError("umeyama_sim3: the points are degenerate (identical or collinear)")
         s = 1.0
-    t = mu_d - s * R @ mu_s
+    R = np.asarray(sim.rotation.matrix(), dtype=np.float64)
+    t = np.asarray(sim.translation, dtype=np.float64).reshape(3)
     return s, R, t
 
 

@@ -6,7 +6,8 @@ absolute rotation errors are taken after the Sim(3) alignment of camera centres 
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
