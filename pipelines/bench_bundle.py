@@ -1,6 +1,6 @@
 """Bundle adjustment: popesfm's GTSAM BA vs ``pycolmap.bundle_adjustment`` (Ceres) on the same problems.
 
-Problems (``popesfm.geometry.bundle.make_synthetic_problem``, seeded): N cameras on a band around a unit
+Problems (``popesfm.synthetic.make_synthetic_problem``, seeded): N cameras on a band around a unit
 sphere of points (object-centric; a point is seen where its normal faces the camera), one shared
 SIMPLE_RADIAL camera (f = 600 px, k = -0.03, 640x480), observation noise 0.5 px, 2 % of the observations
 moved 15-40 px (outliers); the start perturbs every pose but image 1's by 1 deg / 5 % of the camera distance
@@ -35,8 +35,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from popesfm.eval.metrics import ate  # noqa: E402
-from popesfm.geometry.bundle import BundleConfig, bundle_adjust, make_synthetic_problem  # noqa: E402
+from popesfm.geometry.bundle import BundleConfig, bundle_adjust  # noqa: E402
 from popesfm.geometry.triangulate import gather_observations, observation_errors  # noqa: E402
+from popesfm.synthetic import make_synthetic_problem  # noqa: E402
 
 RADIUS = 4.0
 

@@ -9,7 +9,6 @@ from popesfm.geometry.bundle import (
     BundleConfig,
     bundle_adjust,
     covisible_images,
-    make_synthetic_problem,
     pose3_from_rigid3d,
     rigid3d_from_pose3,
 )
@@ -24,6 +23,7 @@ from popesfm.geometry.triangulate import (
     triangulate_and_add,
     triangulate_views,
 )
+from popesfm.synthetic import make_synthetic_problem
 
 
 def _rot_err_deg(a: pycolmap.Rigid3d, b: pycolmap.Rigid3d) -> float:

@@ -1,4 +1,4 @@
-"""Synthetic scenes (popesfm/synthetic.py): the ground truth is exact for the rendered pixels.
+"""Synthetic scenes (popesfm/synthetic/): the ground truth is exact for the rendered pixels.
 
 Poses are ``cam_from_object`` (X_cam = R X_object + t, OpenCV axes); pixels in the COLMAP convention.
 """
@@ -17,6 +17,8 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
 from popesfm import synthetic as S
+from popesfm.geometry.epipolar import essential_from_pose, sampson_residual
+from popesfm.synthetic.textures import DISTRACTOR_PHOTOS, TARGET_PHOTOS
 
 # The scene of `popesfm synth OUT --views 12 --seed 3` (the issue's acceptance command).
 SCENE_CFG = S.SceneConfig(views=12, seed=3)
@@ -103,7 +105,7 @@ def test_textures_are_rich_and_target_photos_are_its_own(scene):
         assert std.min() > 8.0 and std.mean() > 15.0
         gx = np.abs(np.diff(tex.astype(np.float32), axis=1)).mean()
         assert gx > 1.0  # fine detail, not only smooth gradients (a flat face: 0)
-    assert not set(S._TARGET_PHOTOS) & set(S._DISTRACTOR_PHOTOS)
+    assert not set(TARGET_PHOTOS) & set(DISTRACTOR_PHOTOS)
     assert len({t.tobytes() for t in scene.face_textures[:6]}) == 6  # six different target faces
 
 
@@ -212,11 +214,7 @@ def test_sift_two_view_pose_agrees_with_gt(scene):
     a, b = np.c_[n0[keep], np.ones(keep.sum())], np.c_[n1[keep], np.ones(keep.sum())]
 
     def sampson(x):
-        Rm = Rotation.from_rotvec(x[:3]).as_matrix()
-        tt = x[3:] / np.linalg.norm(x[3:])
-        E = np.array([[0, -tt[2], tt[1]], [tt[2], 0, -tt[0]], [-tt[1], tt[0], 0]]) @ Rm
-        Ea, Eb = a @ E.T, b @ E
-        return K[0, 0] * np.sum(b * Ea, 1) / np.sqrt(Ea[:, 0] ** 2 + Ea[:, 1] ** 2 + Eb[:, 0] ** 2 + Eb[:, 1] ** 2)
+        return K[0, 0] * sampson_residual(essential_from_pose(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]), a, b)
 
     x = least_squares(sampson, np.r_[Rotation.from_matrix(R).as_rotvec(), t.ravel()], loss="soft_l1",
                       f_scale=0.5).x
