@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from popesfm.eval.metrics import ate  # noqa: E402
 from popesfm.geometry.bundle import BundleConfig, bundle_adjust  # noqa: E402
-from popesfm.geometry.triangulate import gather_observations, observation_errors  # noqa: E402
+from popesfm.geometry.observations import gather_observations, observation_errors  # noqa: E402
 from popesfm.synthetic import make_synthetic_problem  # noqa: E402
 
 RADIUS = 4.0

@@ -1,4 +1,4 @@
-"""GTSAM bundle adjustment (popesfm.geometry.bundle) and triangulation utilities (popesfm.geometry.triangulate)."""
+"""GTSAM bundle adjustment (popesfm.geometry.bundle) and observation access (popesfm.geometry.observations)."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,17 +12,7 @@ from popesfm.geometry.bundle import (
     pose3_from_rigid3d,
     rigid3d_from_pose3,
 )
-from popesfm.geometry.triangulate import (
-    TriangulationOptions,
-    filter_points,
-    gather_observations,
-    mean_track_length,
-    observation_errors,
-    point_triangulation_angles,
-    reprojection_errors,
-    triangulate_and_add,
-    triangulate_views,
-)
+from popesfm.geometry.observations import gather_observations, observation_errors
 from popesfm.synthetic import make_synthetic_problem
 
 
@@ -82,7 +72,7 @@ def test_global_ba_reaches_noise_level_recovers_poses_and_keeps_the_gauge():
     assert ours < 1.05 * inlier_rmse(oracle)[0]
     assert out_median > 10  # the robust loss did not bend the model to the outliers
     # filtering the outliers and adjusting again ends at the noise level (E|e|^2 = 2 sigma^2 minus fitted dof)
-    filter_points(rec, max_reproj_error=4.0, min_tri_angle_deg=1.0)
+    pycolmap.ObservationManager(rec).filter_all_points3D(4.0, 1.0)
     bundle_adjust(rec, fixed_image_ids=[1])
     assert inlier_rmse(rec)[0] < np.sqrt(2) * prob.noise_px
     # gauge: image 1 (the prompt, identity) is bit-identical; the scale is held by one point coordinate
@@ -175,86 +165,24 @@ def test_refine_intrinsics_recovers_a_perturbed_focal_length(model):
     assert rep.final_median < 1.5 * prob.noise_px
 
 
-# ------------------------------------------------------------------------------------------ triangulation
+# ------------------------------------------------------------------------------------------ observations
 
 
-def _two_cams(baseline: float):
-    cam = pycolmap.Camera(model="SIMPLE_RADIAL", width=640, height=480, params=[600, 320, 240, -0.02], camera_id=1)
-    poses = [
-        pycolmap.Rigid3d(),
-        pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.0, -0.15, 0.0])), np.array([-baseline, 0.0, 0.0])),
-        pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([0.05, 0.15, 0.0])), np.array([baseline, 0.1, 0.0])),
-    ]
-    return cam, poses
-
-
-def _project(cam, pose, x):
-    m = pose.matrix()
-    return np.asarray(cam.img_from_cam((m[:, :3] @ x + m[:, 3])[None]))[0]
-
-
-def test_triangulate_views_checks_angle_error_and_outliers():
-    cam, poses = _two_cams(0.8)
-    x = np.array([0.2, -0.1, 5.0])
-    uv = np.array([_project(cam, p, x) for p in poses])
-    res = triangulate_views(uv, poses, [cam] * 3)
-    assert res.success and res.num_inliers == 3
-    np.testing.assert_allclose(res.xyz, x, atol=1e-6)
-    assert res.tri_angle_deg > 5
-    bad = uv.copy()
-    bad[2] += [25.0, -10.0]  # one corrupted view
-    res = triangulate_views(bad, poses, [cam] * 3, TriangulationOptions(max_reproj_error=2.0))
-    assert res.success and res.inlier_mask.tolist() == [True, True, False]
-    assert res.errors_px[2] > 10
-    cam_s, poses_s = _two_cams(0.02)  # tiny baseline
-    uv_s = np.array([_project(cam_s, p, x) for p in poses_s[:2]])
-    res = triangulate_views(uv_s, poses_s[:2], [cam_s] * 2, TriangulationOptions(min_tri_angle_deg=1.5))
-    assert not res.success and res.reason.startswith("triangulation: angle") and "< 1.5 deg" in res.reason
-    res = triangulate_views(uv[:1], poses[:1], [cam])
-    assert not res.success and res.reason == "triangulation: 1 view(s) < 2"
-
-
-def test_triangulate_and_add_filter_and_summaries():
+def test_observation_errors_match_pycolmap_projection():
     prob = make_synthetic_problem(num_images=8, num_points=400, noise_px=0.3, outlier_fraction=0.05, seed=7)
-    rec = pycolmap.Reconstruction(prob.gt)
-    assert mean_track_length(rec) == pytest.approx(rec.compute_mean_track_length())
-    # mean over observations, against pycolmap's own projection
-    errs = [np.linalg.norm(rec.image(el.image_id).project_point(p.xyz)
-                           - rec.image(el.image_id).points2D[el.point2D_idx].xy)
-            for p in rec.points3D.values() for el in p.track.elements]
-    assert reprojection_errors(rec) == pytest.approx(float(np.mean(errs)), rel=1e-9)
-    # re-triangulate one track from scratch
-    pid = max(rec.points3D.keys(), key=lambda p: rec.points3D[p].track.length())
-    elements = [(el.image_id, el.point2D_idx) for el in rec.points3D[pid].track.elements]
-    xyz = rec.points3D[pid].xyz.copy()
-    rec.delete_point3D(pid)
-    new_pid, res = triangulate_and_add(rec, elements)
-    assert new_pid is not None and res.success
-    assert np.linalg.norm(rec.points3D[new_pid].xyz - xyz) < 0.02
-    assert rec.points3D[new_pid].track.length() == res.num_inliers >= len(elements) - 1
-    again, res2 = triangulate_and_add(rec, elements)  # those 2-D points now have a 3-D point
-    assert again is None and "usable" in res2.reason or res2.num_inliers < 2
-    # filtering removes the outlier observations (15-40 px off) and keeps the good ones
-    n_obs = rec.compute_num_observations()
-    removed = filter_points(rec, max_reproj_error=4.0, min_tri_angle_deg=1.0)
-    assert removed == n_obs - rec.compute_num_observations()
-    n_out = len(prob.outliers)
-    assert 0.8 * n_out <= removed <= n_out + 0.1 * n_obs
+    rec = prob.gt
     obs = gather_observations(rec)
-    err, _ = observation_errors(rec, obs)
-    assert err.max() <= 4.0
-    # low-angle points go: push a point far along the ray of its first camera (tiny angle, still in front)
-    for far in list(rec.points3D.keys()):
-        el = rec.points3D[far].track.elements[0]
-        c = rec.image(el.image_id).projection_center()
-        old = rec.points3D[far].xyz.copy()
-        rec.points3D[far].xyz = c + 1e4 * (old - c)
-        if observation_errors(rec, gather_observations(rec, [far]))[1].min() > 0:
-            break
-        rec.points3D[far].xyz = old
-    assert point_triangulation_angles(rec, [far])[far] < 0.02
-    filter_points(rec, max_reproj_error=1e9, min_tri_angle_deg=1.0)
-    assert not rec.exists_point3D(far)
+    assert len(obs) == rec.compute_num_observations()
+    err, depth = observation_errors(rec, obs)
+    ref = [np.linalg.norm(rec.image(i).project_point(rec.points3D[p].xyz) - xy)
+           for p, i, xy in zip(obs.point3D_ids.tolist(), obs.image_ids.tolist(), obs.xy)]
+    np.testing.assert_allclose(err, ref, rtol=1e-9, atol=1e-9)
+    assert np.all(depth > 0)
+    # a subset of points in a subset of images
+    pid = int(obs.point3D_ids[0])
+    sub = gather_observations(rec, [pid], image_ids=[int(obs.image_ids[0])])
+    assert len(sub) == 1 and sub.point3D_ids[0] == pid
+    assert observation_errors(rec, sub)[0][0] == pytest.approx(err[0])
 
 
 def test_unsupported_camera_model_and_weak_images_are_reported():

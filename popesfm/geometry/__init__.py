@@ -1,1 +1,1 @@
-"""Multi-view geometry: two-view relative pose, absolute pose (PnP), GTSAM bundle adjustment."""
+"""Multi-view geometry: two-view relative pose, epipolar primitives, rotation angles, GTSAM bundle adjustment."""

@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pycolmap
 
-from popesfm.geometry.triangulate import Observations, gather_observations, observation_errors
+from .observations import Observations, gather_observations, observation_errors
 
 __all__ = [
     "SUPPORTED_CAMERA_MODELS",
@@ -333,7 +333,7 @@ def bundle_adjust(
     )
     obs = Observations(obs.point3D_ids[keep], obs.image_ids[keep], obs.point2D_idx[keep], obs.xy[keep])
     err0, depth0 = observation_errors(rec, obs)
-    use = depth0 > 0  # observations behind their camera are left out (filter_points removes them)
+    use = depth0 > 0  # observations behind their camera are left out (the point filter removes them)
     num_skipped = int(np.count_nonzero(~use))
     rmse0, med0 = _rmse_median(err0[use])
     if not cfg.refine_points:
