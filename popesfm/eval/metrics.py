@@ -287,14 +287,14 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> t
         sim = pycolmap.estimate_sim3d(src, dst)
         if sim is None:
             raise ValueError("umeyama_sim3: the points are degenerate (collinear)")
-        s = float(sim.scale)
+        s, rotation, translation = float(sim.scale), sim.rotation, sim.translation
     else:
-        sim = pycolmap.estimate_rigid3d(src, dst)
-        if sim is None:
+        rigid = pycolmap.estimate_rigid3d(src, dst)
+        if rigid is None:
             raise ValueError("umeyama_sim3: the points are degenerate (identical or collinear)")
-        s = 1.0
-    R = np.asarray(sim.rotation.matrix(), dtype=np.float64)
-    t = np.asarray(sim.translation, dtype=np.float64).reshape(3)
+        s, rotation, translation = 1.0, rigid.rotation, rigid.translation
+    R = np.asarray(rotation.matrix(), dtype=np.float64)
+    t = np.asarray(translation, dtype=np.float64).reshape(3)
     return s, R, t
 
 

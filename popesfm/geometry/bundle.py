@@ -51,6 +51,7 @@ import time
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pycolmap
@@ -186,7 +187,7 @@ def _unsupported(name: str) -> str:
 
 @dataclass
 class _VarCalib:
-    value: object  # gtsam calibration
+    value: Any  # gtsam calibration
     factor: type  # GeneralSFMFactor2<Calib>
     prior: type | None  # PriorFactor<Calib>
     free: np.ndarray  # (dim,) bool: optimised components
@@ -205,6 +206,7 @@ def _variable_calibration(camera: pycolmap.Camera, cfg: BundleConfig, notes: lis
         if not fo:
             return None
         return _VarCalib(gtsam.Cal3f(p[0], p[1], p[2]), gtsam.GeneralSFMFactor2Cal3f, None, np.array([True]), "atCal3f")
+    cal: Any  # the gtsam calibration type of the model
     if name == "PINHOLE":
         free = np.array([fo, fo, False, pp, pp])
         cal = gtsam.Cal3_S2(p[0], p[1], 0.0, p[2], p[3])
@@ -358,10 +360,11 @@ def bundle_adjust(
         _trivial_frame_check(rec, iid)
 
     def _report(**kw) -> BundleReport:
-        base = dict(initial_rmse=rmse0, final_rmse=rmse0, initial_median=med0, final_median=med0, iterations=0,
-                    seconds=time.perf_counter() - t0, num_residuals=int(use.sum()), num_images=len(var_imgs),
-                    num_constant_images=len(const_imgs), num_points=len(var_pts),
-                    num_constant_points=len(const_pts), num_skipped=num_skipped, notes=notes)
+        base: dict[str, Any] = dict(
+            initial_rmse=rmse0, final_rmse=rmse0, initial_median=med0, final_median=med0, iterations=0,
+            seconds=time.perf_counter() - t0, num_residuals=int(use.sum()), num_images=len(var_imgs),
+            num_constant_images=len(const_imgs), num_points=len(var_pts),
+            num_constant_points=len(const_pts), num_skipped=num_skipped, notes=notes)
         base.update(kw)
         return BundleReport(**base)
 
@@ -495,7 +498,7 @@ def bundle_adjust(
         rec.points3D[pid].xyz = np.asarray(result.atPoint3(pkey(pid)), dtype=np.float64)
     for cid, vc in var_cal.items():
         cam = rec.camera(cid)
-        cam.params = _params_from_calibration(cam, getattr(result, vc.getter)(kkey(cid)))
+        cam.params = _params_from_calibration(cam, getattr(result, vc.getter)(kkey(cid))).tolist()
     rec.update_point_3d_errors()
 
     err1, _ = observation_errors(rec, obs)

@@ -195,14 +195,14 @@ def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndar
         n1 = normalized_points(kpts1, K1)
         method = cv2.USAC_MAGSAC if cfg.estimator == "magsac" else cv2.RANSAC
         cv2.setRNGSeed(int(cfg.seed))
-        E, m = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=float(cfg.confidence),
-                                    threshold=float(cfg.max_error_px) / f, maxIters=int(cfg.max_iters))
-        if E is None or m is None:
+        E, m_cv = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=float(cfg.confidence),
+                                       threshold=float(cfg.max_error_px) / f, maxIters=int(cfg.max_iters))
+        if E is None or m_cv is None:
             return None
         E = E[:3]
-        m = m.reshape(-1).astype(bool)
+        m = np.asarray(m_cv).reshape(-1).astype(bool)
         _, Rc, tc, m2 = cv2.recoverPose(E, n0, n1, np.eye(3), mask=m.astype(np.uint8).copy())
-        mask = m & (m2.reshape(-1) > 0)
+        mask = m & (np.asarray(m2).reshape(-1) > 0)
         if mask.sum() < 5:
             return None
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rc), tc.reshape(3))

@@ -95,7 +95,7 @@ def make_synthetic_problem(
     if focal_error:
         p = np.asarray(noisy_cam.params, dtype=np.float64)
         p[list(noisy_cam.focal_length_idxs())] *= 1.0 + focal_error
-        noisy_cam.params = p
+        noisy_cam.params = p.tolist()
     rec.add_camera_with_trivial_rig(noisy_cam)
 
     tracks: list[list[tuple[int, int]]] = [[] for _ in range(num_points)]

@@ -20,7 +20,7 @@ def intrinsics(width: int, height: int, focal_factor: float = 1.1) -> np.ndarray
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def look_at(center: Sequence[float], target: Sequence[float], roll_deg: float = 0.0
+def look_at(center: Sequence[float] | np.ndarray, target: Sequence[float] | np.ndarray, roll_deg: float = 0.0
             ) -> tuple[np.ndarray, np.ndarray]:
     """Pose of a camera at ``center`` looking at ``target`` with the object-frame +z up in the image.
 

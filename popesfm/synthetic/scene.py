@@ -144,7 +144,7 @@ class Solid:
         return O, u * (tw / wu), v * (th / hv), tw, th
 
 
-def _box(size: Sequence[float], center: Sequence[float] = (0, 0, 0), yaw: float = 0.0) -> Solid:
+def _box(size: Sequence[float] | np.ndarray, center: Sequence[float] = (0, 0, 0), yaw: float = 0.0) -> Solid:
     sx, sy, sz = (float(s) / 2 for s in size)
     V = np.array([[x, y, z] for z in (-sz, sz) for y in (-sy, sy) for x in (-sx, sx)])
     F = [[0, 2, 6, 4], [1, 3, 7, 5], [0, 1, 5, 4], [2, 3, 7, 6], [0, 1, 3, 2], [4, 5, 7, 6]]
@@ -174,9 +174,9 @@ def _random_distractor(rng: np.random.Generator) -> tuple[str, np.ndarray, list[
         r = rng.uniform(0.3, 0.5)
         ang = rng.uniform(0, 2 * np.pi) + np.array([0.0, 2.1, 4.2]) + rng.uniform(-0.3, 0.3, 3)
         h = rng.uniform(0.5, 1.0)
-        tri = np.stack([r * np.cos(ang), r * np.sin(ang)], 1)
-        tri -= tri.mean(axis=0)
-        V = np.array([[x, y, z] for z in (0.0, h) for (x, y) in tri])
+        base = np.stack([r * np.cos(ang), r * np.sin(ang)], 1)
+        base -= base.mean(axis=0)
+        V = np.array([[x, y, z] for z in (0.0, h) for (x, y) in base])
         F = [[0, 1, 2], [3, 4, 5], [0, 1, 4, 3], [1, 2, 5, 4], [2, 0, 3, 5]]
     return kind, V, F
 
@@ -245,7 +245,7 @@ class Scene:
         q = 2**MIP_LEVELS
         atlas_w = 4096
         order = sorted(range(len(faces)), key=lambda i: -faces[i][6])
-        offs = [None] * len(faces)
+        offs: list[tuple[int, int]] = [(0, 0)] * len(faces)  # every entry is set below
         x = y = shelf_h = 0
         for i in order:
             tw, th = faces[i][5], faces[i][6]

@@ -94,8 +94,7 @@ def _draw_marks(rng: np.random.Generator, img: np.ndarray, n: int, margin: int =
             cv2.rectangle(img, p, q, col, thick, cv2.LINE_AA)
         else:
             k = int(rng.integers(3, 6))
-            pts = np.array(p) + rng.integers(-size, size + 1, size=(k, 2))
-            pts = pts.astype(np.int32).reshape(-1, 1, 2)
+            pts = (np.array(p) + rng.integers(-size, size + 1, size=(k, 2))).astype(np.int32).reshape(-1, 1, 2)
             if kind == 2 or thick < 0:
                 cv2.fillPoly(img, [pts], col, cv2.LINE_AA)
             else:
@@ -185,7 +184,7 @@ def ground_texture(rng: np.random.Generator, n: int = 1024) -> np.ndarray:
     for name in _GROUND_PHOTOS:
         layers.append(_photo_crop(rng, name, half, half, colourise=False))
     wts = rng.dirichlet(np.ones(len(layers)))
-    base = sum(float(wt) * layer for wt, layer in zip(wts, layers))
+    base = np.asarray(sum(float(wt) * layer for wt, layer in zip(wts, layers)))
     base = (base - base.mean()) / (base.std() + 1e-6)
     tile = np.concatenate([np.concatenate([base, base[:, ::-1]], 1),
                            np.concatenate([base[::-1], base[::-1, ::-1]], 1)], 0)[..., None]
