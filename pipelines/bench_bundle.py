@@ -1,6 +1,6 @@
 """Bundle adjustment: popesfm's GTSAM BA vs ``pycolmap.bundle_adjustment`` (Ceres) on the same problems.
 
-Problems (``popesfm.geometry.bundle.make_synthetic_problem``, seeded): N cameras on a band around a unit
+Problems (``popesfm.synthetic.make_synthetic_problem``, seeded): N cameras on a band around a unit
 sphere of points (object-centric; a point is seen where its normal faces the camera), one shared
 SIMPLE_RADIAL camera (f = 600 px, k = -0.03, 640x480), observation noise 0.5 px, 2 % of the observations
 moved 15-40 px (outliers); the start perturbs every pose but image 1's by 1 deg / 5 % of the camera distance
@@ -33,8 +33,9 @@ import numpy as np
 import pycolmap
 
 from popesfm.eval.metrics import ate
-from popesfm.geometry.bundle import BundleConfig, bundle_adjust, make_synthetic_problem
-from popesfm.geometry.triangulate import gather_observations, observation_errors
+from popesfm.geometry.bundle import BundleConfig, bundle_adjust
+from popesfm.geometry.observations import gather_observations, observation_errors
+from popesfm.synthetic import make_synthetic_problem
 
 from .datasets import ROOT
 
