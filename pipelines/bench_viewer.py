@@ -11,9 +11,10 @@ run from scratch into a fresh folder, ``--repeats`` times, alternating).
 
 Usage (prints the markdown table and writes it to --out)::
 
-    .venv/bin/python pipelines/bench_viewer.py --out /tmp/bench_viewer.md
-    .venv/bin/python pipelines/bench_viewer.py --scene /tmp/scene8 --views 8 --repeats 2 --out /tmp/bench_viewer.md
+    python -m pipelines.bench_viewer --out /tmp/bench_viewer.md
+    python -m pipelines.bench_viewer --scene /tmp/scene8 --views 8 --repeats 2 --out /tmp/bench_viewer.md
 """
+
 from __future__ import annotations
 
 import argparse
@@ -25,9 +26,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def build_model(n_views: int, n_points: int, seed: int = 0):
@@ -48,8 +46,8 @@ def build_model(n_views: int, n_points: int, seed: int = 0):
         R = np.stack([x, np.cross(z, x), z])
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rotation.from_matrix(R).as_quat()), -R @ C)
         rec.add_image_with_trivial_frame(
-            pycolmap.Image(name=f"{i:03d}.png", keypoints=np.zeros((n_points, 2)), camera_id=1, image_id=i + 1),
-            pose)
+            pycolmap.Image(name=f"{i:03d}.png", keypoints=np.zeros((n_points, 2)), camera_id=1, image_id=i + 1), pose
+        )
     col = rng.integers(0, 255, (n_points, 3), dtype=np.uint8)
     for j in range(n_points):
         track = pycolmap.Track()
@@ -89,9 +87,14 @@ def _busy(ms: float) -> None:
 
 def simulate(observer, rec, steps: int, work_ms: float, n_views: int) -> dict:
     """A mapper loop: ``steps`` x (work, on_stage, on_update); returns wall and in-call times (s)."""
-    report = {"version": 1, "images_dir": "/nonexistent", "prompt": {"name": "000.png", "path": "/nonexistent"},
-              "views": [{"name": f"{i:03d}.png", "status": "registered", "reason": ""} for i in range(n_views)],
-              "totals": {"registered": n_views, "views": n_views}, "finished": False}
+    report = {
+        "version": 1,
+        "images_dir": "/nonexistent",
+        "prompt": {"name": "000.png", "path": "/nonexistent"},
+        "views": [{"name": f"{i:03d}.png", "status": "registered", "reason": ""} for i in range(n_views)],
+        "totals": {"registered": n_views, "views": n_views},
+        "finished": False,
+    }
     image = np.zeros((480, 640, 3), np.uint8)
     mask = np.zeros((480, 640), bool)
     observer.on_start([f"{i:03d}.png" for i in range(n_views)], "000.png")
@@ -110,7 +113,8 @@ def simulate(observer, rec, steps: int, work_ms: float, n_views: int) -> dict:
 
 
 def part1(args) -> list[str]:
-    from popesfm.viewer import LiveViewer, ReconstructionObserver, ViewerConfig
+    from popesfm.sfm.observer import ReconstructionObserver
+    from popesfm.viewer import LiveViewer, ViewerConfig
 
     print(f"building a model with {args.points} points x {args.views} views ...", flush=True)
     rec = build_model(args.views, args.points)
@@ -118,8 +122,10 @@ def part1(args) -> list[str]:
 
     def row(name, res, extra=""):
         c = np.array(res["calls"]) * 1e3
-        rows.append(f"| {name} | {np.median(c):.3f} | {c.mean():.2f} | {c.max():.1f} | {res['finish'] * 1e3:.1f} | "
-                    f"{res['wall']:.2f} | {extra} |")
+        rows.append(
+            f"| {name} | {np.median(c):.3f} | {c.mean():.2f} | {c.max():.1f} | {res['finish'] * 1e3:.1f} | "
+            f"{res['wall']:.2f} | {extra} |"
+        )
 
     base = simulate(ReconstructionObserver(), rec, args.steps, args.work_ms, args.views)
     row("no-op observer (baseline)", base, "")
@@ -131,22 +137,25 @@ def part1(args) -> list[str]:
             res = simulate(v, rec, args.steps, args.work_ms, args.views)
             v.wait_until_idle(60)
             caps = np.array(v.stats.capture_s) * 1e3
-            note = (f"{100 * (res['wall'] / base['wall'] - 1):+.1f} %; {v.stats.captures} model copies, "
-                    f"{np.median(caps):.1f} ms each (median)")
+            note = (
+                f"{100 * (res['wall'] / base['wall'] - 1):+.1f} %; {v.stats.captures} model copies, "
+                f"{np.median(caps):.1f} ms each (median)"
+            )
             row(label, res, note)
     # the single-capture cost in isolation (fast path / attribute path), mapper thread only
-    from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
     import pycolmap
 
-    t_fast, t_copy, t_walk = [], [], []
+    from popesfm.viewer import camera_views_from_reconstruction, points_from_reconstruction
+
+    t_copy, t_read, t_walk = [], [], []
     for _ in range(5):
         t = time.perf_counter()
         camera_views_from_reconstruction(rec)
-        points_from_reconstruction(rec, with_attributes=False)
-        t_fast.append(time.perf_counter() - t)
-        t = time.perf_counter()
         cp = pycolmap.Reconstruction(rec)
         t_copy.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        points_from_reconstruction(cp, with_attributes=False)
+        t_read.append(time.perf_counter() - t)
         t = time.perf_counter()
         points_from_reconstruction(cp, with_attributes=True)
         t_walk.append(time.perf_counter() - t)
@@ -161,15 +170,15 @@ def part1(args) -> list[str]:
         "|---|---|---|---|---|---|---|",
         *rows,
         "",
-        f"One model copy in the mapper thread: cameras + C++ PLY export of the points {ms(t_fast)} ms (default); "
-        f"C++ model copy {ms(t_copy)} ms (filters on), then walked in the viewer thread in {ms(t_walk)} ms.",
+        f"One model copy in the mapper thread: cameras + C++ model copy {ms(t_copy)} ms; its points read in the "
+        f"viewer thread in {ms(t_read)} ms (xyz, colour), {ms(t_walk)} ms with the attributes (filters on).",
     ]
     return head
 
 
 def part2(args) -> list[str]:
-    from popesfm.progress import CompositeObserver
     from popesfm.sfm.config import ReconstructConfig
+    from popesfm.sfm.observer import CompositeObserver
     from popesfm.sfm.pipeline import reconstruct
     from popesfm.synthetic import SceneConfig, generate_scene, load_gt
     from popesfm.viewer import LiveViewer
@@ -188,9 +197,16 @@ def part2(args) -> list[str]:
                 live = LiveViewer(port=0, verbose=False) if label == "with --viewer" else None
                 t = time.perf_counter()
                 # GT masks replace the detector so that the runs measure the mapper + viewer, not MobileSAM
-                res = reconstruct(scene / "images", scene / "prompt.png", Path(tmp) / "out", ReconstructConfig(),
-                                  intrinsics=fmt(K), prompt_intrinsics=fmt(pK), masks=scene / "gt_masks",
-                                  observer=CompositeObserver(live))
+                res = reconstruct(
+                    scene / "images",
+                    scene / "prompt.png",
+                    Path(tmp) / "out",
+                    ReconstructConfig(),
+                    intrinsics=fmt(K),
+                    prompt_intrinsics=fmt(pK),
+                    masks=scene / "gt_masks",
+                    observer=CompositeObserver(live),
+                )
                 walls[label].append(time.perf_counter() - t)
                 regs[label] = res.num_registered
                 if live is not None:
@@ -217,7 +233,7 @@ def part2(args) -> list[str]:
     ]
 
 
-def main() -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--points", type=int, default=50_000)
     ap.add_argument("--views", type=int, default=8)
@@ -228,9 +244,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--skip-part1", action="store_true")
     ap.add_argument("--out", type=Path, default=None)
-    args = ap.parse_args()
-    lines = [f"Machine: {platform.machine()}, {platform.processor() or platform.system()}; "
-             f"command: `python pipelines/bench_viewer.py {' '.join(sys.argv[1:])}`", ""]
+    args = ap.parse_args(argv)
+    lines = [
+        f"Machine: {platform.machine()}, {platform.processor() or platform.system()}; "
+        f"command: `python -m pipelines.bench_viewer {' '.join(sys.argv[1:])}`",
+        "",
+    ]
     if not args.skip_part1:
         lines += part1(args)
     if args.scene:
@@ -242,4 +261,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -10,8 +10,8 @@ Pipeline: :class:`popesfm.detect.Detector` finds the object in the target (propo
 retrieval -> re-rank by confident matches), then :func:`popesfm.geometry.twoview.relative_pose` estimates
 the relative pose from the winning crop's matches in the crops' pixels with the crops' K (the prompt
 resized to ``detect.prompt_size``, the target crop of ``detect.crop_size``); the matches are reported in
-each image's own pixels (the prompt as given, the full target).  Whatever goes wrong (unreadable image, bad K, no proposal,
-too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
+each image's own pixels (the prompt as given, the full target).  Whatever goes wrong (unreadable image, bad
+K, no proposal, too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
 missing model weight (:class:`popesfm.models.weights.MissingWeightsError`, raised by :func:`load_models`).
 """
 from __future__ import annotations
@@ -27,9 +27,11 @@ import numpy as np
 from .config import ModelConfig
 from .detect import DetectConfig, Detection, DetectionError, Detector
 from .geometry.twoview import TwoViewConfig, relative_pose, scale_from_box
+from .models.loading import Models
+from .models.loading import load_models as _load_models
 from .types import Matches, PoseResult
 
-__all__ = ["PoseConfig", "Models", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
+__all__ = ["PoseConfig", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
            "read_pairs", "save_visualisation", "pose_from_detection", "default_K", "DEFAULT_MATCHER"]
 
 # Matcher of the pose task: XFeat* (semi-dense) was the most accurate offline matcher on the LM-O pairs and
@@ -45,7 +47,7 @@ def _default_models() -> ModelConfig:
 # Calibrated failure of the pose task (pipelines/lmo.py on an LM-O pair draw disjoint from the benchmark's;
 # docs/benchmarks.md): a pose is claimed only with >= 25 inliers and a rotation that moves by <= 5 deg
 # (median) when 20 % of the matches are left out; otherwise "failed" with the reason.
-POSE_TWOVIEW = dict(min_inliers=25, bootstrap=6, bootstrap_fraction=0.8, max_rot_spread_deg=5.0)
+POSE_TWOVIEW: dict[str, Any] = dict(min_inliers=25, bootstrap=6, bootstrap_fraction=0.8, max_rot_spread_deg=5.0)
 
 
 @dataclass
@@ -62,52 +64,9 @@ class PoseConfig:
     object_size: float | None = None  # the object's largest 3-D extent: gives a metric t (same unit)
 
 
-class Models:
-    """The three networks of the pose task, loaded once and shared by every call.
-
-    Each is built on first use (``models.segmenter`` etc.), so a run that never segments (a reconstruction
-    with ``--masks``) never loads the segmenter; ``load_models(..., eager=True)`` builds all three at once
-    (a missing weight then fails before any work).  Objects given to the constructor are used as they are.
-    """
-
-    def __init__(self, segmenter: Any = None, descriptor: Any = None, matcher: Any = None,
-                 config: ModelConfig | None = None):
-        self.config = config if config is not None else _default_models()
-        self._segmenter, self._descriptor, self._matcher = segmenter, descriptor, matcher
-
-    @property
-    def segmenter(self) -> Any:
-        if self._segmenter is None:
-            from .models.segment import build_segmenter
-
-            self._segmenter = build_segmenter(self.config.segmenter, self.config)
-        return self._segmenter
-
-    @property
-    def descriptor(self) -> Any:
-        if self._descriptor is None:
-            from .models.describe import build_descriptor
-
-            # only the SAM-pooling descriptor needs the segmenter (it shares its image embedding)
-            seg = self.segmenter if "sam" in str(self.config.descriptor) else None
-            self._descriptor = build_descriptor(self.config.descriptor, self.config, segmenter=seg)
-        return self._descriptor
-
-    @property
-    def matcher(self) -> Any:
-        if self._matcher is None:
-            from .models.match import build_matcher
-
-            self._matcher = build_matcher(self.config.matcher, self.config)
-        return self._matcher
-
-    def __repr__(self) -> str:
-        c = self.config
-        return f"Models(segmenter={c.segmenter!r}, descriptor={c.descriptor!r}, matcher={c.matcher!r})"
-
-
 def load_models(config: PoseConfig | ModelConfig | None = None, eager: bool = True) -> Models:
-    """The segmenter, descriptor and matcher named in ``config``.
+    """The segmenter, descriptor and matcher of ``config`` (:func:`popesfm.models.loading.load_models`); without
+    a config, the pose task's (:data:`DEFAULT_MATCHER`, :data:`DEFAULT_DESCRIPTOR`).
 
     ``eager`` (default) builds all three now; ``eager=False`` builds each on first use.  Raises
     :class:`popesfm.models.weights.MissingWeightsError` (one-line message) when a weight is missing.
@@ -116,10 +75,7 @@ def load_models(config: PoseConfig | ModelConfig | None = None, eager: bool = Tr
         mc = config.models
     else:
         mc = config if config is not None else _default_models()
-    models = Models(config=mc)
-    if eager:
-        models.segmenter, models.descriptor, models.matcher  # noqa: B018 - build them now
-    return models
+    return _load_models(mc, eager)
 
 
 # ------------------------------------------------------------------------------------------ inputs
@@ -268,6 +224,7 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
 
     if not det.ok:
         return out("failed", det.reason)
+    assert det.prompt_crop is not None and det.crop is not None  # an ok detection has both
     m = det.matches if det.matches is not None else Matches.empty()
     # The pose is estimated in the matching crops' pixels with the crops' K (a crop does not change the
     # camera's pose): both sides then have similar scales and ``twoview.max_error_px`` means crop pixels.
@@ -283,8 +240,8 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     res.num_inliers = tv.num_inliers
     res.model = tv.model
     res.R, res.t = tv.R, tv.t
-    if tv.R is not None and cfg.object_size is not None and det.box is not None:
-        pbox = _mask_box(det.prompt_crop)
+    if tv.R is not None and tv.t is not None and cfg.object_size is not None and det.box is not None:
+        pbox = _prompt_box(det.prompt_crop)
         if pbox is not None:
             try:
                 tm, _info = scale_from_box(tv.R, tv.t, Kp, pbox, Kt, det.box, object_size=cfg.object_size)
@@ -294,8 +251,8 @@ def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, sec
     return out(tv.status, tv.reason)
 
 
-def _mask_box(pc) -> np.ndarray | None:
-    """The prompt object's box in the prompt image's own pixels."""
+def _prompt_box(pc) -> np.ndarray | None:
+    """The prompt object's box in the prompt image's own pixels (None without a mask or for an empty one)."""
     from .crop import mask_box
 
     if pc.mask is None:
@@ -355,53 +312,55 @@ def estimate_pose_batch(pairs: Sequence[dict[str, Any]], config: PoseConfig | No
                         ) -> list[PoseResult]:
     """:func:`estimate_pose` over pairs (dicts with prompt, target, prompt_K, target_K, optional
     prompt_mask, object_size), loading the models once.  A pair that fails is a failed result with its
-    reason; the batch never stops on one pair.  ``progress``: a tqdm bar on stderr (True), none (False) or
-    a callback ``f(done, total)``."""
+    reason; the batch never stops on one pair.  ``progress``: a rich progress bar on stderr (True; removed
+    when the batch ends), none (False) or a callback ``f(done, total)``."""
     cfg = config or PoseConfig()
     models = models or load_models(cfg)
     detector = Detector(models, cfg.detect)
     results: list[PoseResult] = []
     bar = None
     if progress is True:
-        from tqdm import tqdm
+        from .progress import CountBar
 
-        bar = tqdm(total=len(pairs), desc="pose", unit="pair", leave=False)
-    for i, p in enumerate(pairs):
-        pc = cfg
-        if p.get("object_size") is not None:
-            import copy
-
-            pc = copy.copy(cfg)
-            pc.object_size = float(p["object_size"])
-        mask = None
-        reason = None
-        if p.get("prompt_mask"):
-            from .io import ImageError, load_mask
-
-            try:
-                mask = load_mask(p["prompt_mask"])
-            except ImageError as exc:
-                reason = f"prompt_mask: {exc}"
-        if reason is not None:
-            res = _failed(reason)
-        else:
-            try:
-                res = estimate_pose(p["prompt"], p["target"], p.get("prompt_K"), p.get("target_K"), config=pc,
-                                    models=models, prompt_mask=mask, detector=detector)
-            except Exception as exc:  # one bad pair never stops the batch
-                from .models.weights import MissingWeightsError
-
-                if isinstance(exc, MissingWeightsError):
-                    raise
-                res = _failed(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
-        results.append(res)
+        bar = CountBar(len(pairs), "pose", unit="pairs")
+    try:
+        for i, p in enumerate(pairs):
+            results.append(_batch_pair(p, cfg, models, detector))
+            if bar is not None:
+                bar.update()
+            elif callable(progress):
+                progress(i + 1, len(pairs))
+    finally:
         if bar is not None:
-            bar.update(1)
-        elif callable(progress):
-            progress(i + 1, len(pairs))
-    if bar is not None:
-        bar.close()
+            bar.close()
     return results
+
+
+def _batch_pair(p: dict[str, Any], cfg: PoseConfig, models: Models, detector: Detector) -> PoseResult:
+    """One pair of :func:`estimate_pose_batch`: a failed result for anything but a missing weight."""
+    pc = cfg
+    if p.get("object_size") is not None:
+        import copy
+
+        pc = copy.copy(cfg)
+        pc.object_size = float(p["object_size"])
+    mask = None
+    if p.get("prompt_mask"):
+        from .io import ImageError, load_mask
+
+        try:
+            mask = load_mask(p["prompt_mask"])
+        except ImageError as exc:
+            return _failed(f"prompt_mask: {exc}")
+    try:
+        return estimate_pose(p["prompt"], p["target"], p.get("prompt_K"), p.get("target_K"), config=pc,
+                             models=models, prompt_mask=mask, detector=detector)
+    except Exception as exc:  # one bad pair never stops the batch
+        from .models.weights import MissingWeightsError
+
+        if isinstance(exc, MissingWeightsError):
+            raise
+        return _failed(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
 
 
 def run_pairs_file(pairs_json: str | Path, out_json: str | Path, config: PoseConfig | None = None,

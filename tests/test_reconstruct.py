@@ -301,7 +301,7 @@ def _scene_pixels(img: np.ndarray) -> int:
 
 def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browser):
     """`reconstruct --viewer` in a real browser: after more views are registered the page shows more."""
-    from popesfm.progress import CompositeObserver
+    from popesfm.sfm.observer import CompositeObserver
     from popesfm.viewer import LiveViewer, ViewerConfig
 
     b = browser
@@ -495,7 +495,7 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
     from types import SimpleNamespace
 
     from popesfm.io import load_mask, save_mask
-    from popesfm.pose import load_models
+    from popesfm.models.loading import load_models
     from popesfm.sfm.config import MapperConfig
     from popesfm.sfm.silhouette import complete_mask, silhouette_agreement
     from popesfm.sfm.state import OutputLayout

@@ -80,7 +80,7 @@ def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches
     stats: dict[tuple[int, int], PairStats] = {}
     try:
         rig_of_camera: dict[int, int] = {}
-        for key, cam in cameras.items():
+        for cam in cameras.values():
             cid = db.write_camera(cam, use_camera_id=True)
             assert cid == cam.camera_id
             rig = pycolmap.Rig(rig_id=cid)
@@ -101,7 +101,7 @@ def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches
         opts.ransac.max_error = float(max_error)
         opts.ransac.random_seed = 0
         opts.detect_watermark = False
-        for (i, j), (ia, ib, conf) in pair_ids.items():
+        for (i, j), (ia, ib, _conf) in pair_ids.items():
             pairs = np.unique(np.stack([ia, ib], axis=1), axis=0).astype(np.uint32)
             # one keypoint may not match two keypoints of the other image: keep the first of each
             _, first_a = np.unique(pairs[:, 0], return_index=True)

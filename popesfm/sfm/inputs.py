@@ -6,6 +6,7 @@ resume checks).
 Intrinsics ``K`` follow COLMAP's pixel convention (pixel centres at +0.5)."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,10 +93,7 @@ def views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | Non
         given_size = Counter((w, h) for _, w, h in sized).most_common(1)[0][0]
         check_intrinsics(given, *given_size, "--intrinsics")
     for p, w, h in sized:
-        if given is not None:
-            intr = intrinsics_for_size(given, given_size, (w, h), p)
-        else:
-            intr = intrinsics_prior(p, w, h)
+        intr = intrinsics_for_size(given, given_size, (w, h), p) if given is not None else intrinsics_prior(p, w, h)
         K = intr.K
         views.append(View(name=p.name, path=p, width=w, height=h, K=K, intrinsics_source=intr.source,
                           camera_key=(w, h, round(K[0, 0], 3), round(K[1, 1], 3), round(K[0, 2], 3),
@@ -157,10 +155,8 @@ def duplicates(files: list[Path]) -> list[str | None]:
 
     by_size: dict[int, list[int]] = defaultdict(list)
     for i, p in enumerate(files):
-        try:
+        with contextlib.suppress(OSError):
             by_size[p.stat().st_size].append(i)
-        except OSError:
-            pass
     out: list[str | None] = [None] * len(files)
     for idx in by_size.values():
         if len(idx) < 2:

@@ -119,7 +119,7 @@ def _lock(root: Path) -> IO[str]:
     import fcntl
 
     path = root / LOCK
-    f = open(path, "a+")
+    f = open(path, "a+")  # noqa: SIM115 - held open: the lock lasts as long as the file is open
     try:
         fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError as exc:

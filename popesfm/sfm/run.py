@@ -98,7 +98,7 @@ class RunState:
         ``"detector"`` (POPE's detector over them)."""
         if kind not in self.loaded:
             if kind == "models":
-                from ..pose import load_models
+                from ..models.loading import load_models
 
                 # the segmenter is built only when the detector runs (not with --masks)
                 m = load_models(self.cfg.models, eager=False)

@@ -249,5 +249,6 @@ def read_model(folder: Path):
     try:
         return pycolmap.Reconstruction(str(folder))
     except (RuntimeError, ValueError) as exc:
-        raise DamagedOutputError(f"the model in {folder} cannot be read ({str(exc).splitlines()[0] if str(exc) else exc}"
-                                 f"); start again with --overwrite") from None
+        why = str(exc).splitlines()[0] if str(exc) else exc
+        raise DamagedOutputError(f"the model in {folder} cannot be read ({why}); start again with --overwrite"
+                                 ) from None

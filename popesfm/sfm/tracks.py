@@ -65,10 +65,7 @@ class KeypointStore:
 
     # ---------------------------------------------------------------- grid / exact
     def _cell_keys(self, kpts: np.ndarray) -> np.ndarray:
-        if self.quantise == "exact":
-            c = np.round(kpts * _EXACT_RES)
-        else:
-            c = np.floor(kpts / self.cell_size)
+        c = np.round(kpts * _EXACT_RES) if self.quantise == "exact" else np.floor(kpts / self.cell_size)
         c = c.astype(np.int64)
         if np.any(np.abs(c) >= _OFF):
             raise ValueError("KeypointStore: keypoint coordinates out of range")
