@@ -107,6 +107,7 @@ def register_initial(run: RunState, pair_stats) -> bool:
             r0, r1 = xyz - c0, xyz - c1
             cosang = np.sum(r0 * r1, 1) / np.maximum(np.linalg.norm(r0, axis=1) * np.linalg.norm(r1, axis=1), 1e-12)
             angle = float(np.degrees(np.median(np.arccos(np.clip(cosang, -1, 1)))))
+        assert tv.R is not None  # an "ok" two-view result has a rotation
         rot = rotation_angle_deg(tv.R)
         entry.update({"points": int(npts), "median_tri_angle": round(angle, 2), "rotation": round(rot, 2)})
         tried.append(entry)

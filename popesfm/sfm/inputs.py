@@ -86,7 +86,7 @@ def views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | Non
             problems.append({"name": p.name, "status": "failed", "reason": str(exc)})
             continue
         sized.append((p, w, h))
-    given_size = None
+    given_size = (0, 0)  # the image size --intrinsics belong to (set when they are given)
     if given is not None and sized:  # --intrinsics belong to the most common image size
         from collections import Counter
 

@@ -110,6 +110,7 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
             else:
                 reason = det.reason or "object not found"
         if found:
+            assert mask is not None  # found: a user mask or the detector's
             save_mask(mpath, mask)
             v.box, v.mask_path, v.status = mask_box(mask), mpath, "detected"
         else:

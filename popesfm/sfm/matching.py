@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import MutableMapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -165,7 +166,7 @@ def release_memory() -> None:
         _LIBC.malloc_trim(0)
 
 
-_LIBC = None
+_LIBC: Any = None  # ctypes.CDLL of libc once loaded, False where it cannot be
 
 
 class MatchStore(MutableMapping):

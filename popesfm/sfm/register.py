@@ -98,9 +98,10 @@ def register_views(run: RunState, min_agreement: float | None = None, defer: boo
         t = time.time()
         run.stage("next view")
         nxt: list[int] = [i for i in run.mapper.find_next_images(opts, False) if may_try(i)]
-        registered_id, was_deferred = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
+        picked = confident_first(nxt, attempt, undo, confident, mc.defer_candidates)
+        registered_id, was_deferred = picked
         fresh_completion.clear()
-        if was_deferred:
+        if was_deferred and registered_id is not None:
             by_id[registered_id].info["deferred"] = True
         run.timed("register", t)
         if registered_id is None:

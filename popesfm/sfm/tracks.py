@@ -20,6 +20,8 @@ is the mean of the keypoints that fell into its cell (``position="mean"``, defau
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 __all__ = ["KeypointStore"]
@@ -58,7 +60,7 @@ class KeypointStore:
         self._anchor = np.zeros((0, 2))  # id -> anchor position (first keypoint of the id)
         self._sum = np.zeros((0, 2))
         self._count = np.zeros(0, np.int64)
-        self._tree = None  # snap: KD-tree over the anchors, rebuilt after new ids
+        self._tree: Any = None  # snap: scipy cKDTree over the anchors, rebuilt after new ids
 
     def __len__(self) -> int:
         return len(self._anchor)
