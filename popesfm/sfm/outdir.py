@@ -140,8 +140,10 @@ def _lock(root: Path) -> IO[str]:
 
 
 def _atomic_leftover(name: str) -> bool:
-    """A temporary file of the atomic writer (``.report.json.XXXX.tmp``) that an interrupted write left."""
-    return name.startswith(".") and name.endswith(".tmp") and any(name[1:].startswith(o + ".") for o in OWNED)
+    """A temporary file of an atomic writer (``.report.json.XXXX.tmp``, ``.points.ply.XXXX.tmp.ply``) that an
+    interrupted write left."""
+    return (name.startswith(".") and name.endswith((".tmp", ".tmp.ply"))
+            and any(name[1:].startswith(o + ".") for o in OWNED))
 
 
 def _user_entries(root: Path) -> list[str]:

@@ -5,7 +5,9 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..io import atomic_write_bytes
+import numpy as np
+
+from ..io import Open3DUnavailable, write_ply
 from .report import ReconstructResult
 from .run import RunState
 from .state import write_model_atomic
@@ -25,10 +27,13 @@ def write_points_ply(run: RunState) -> None:
             rec.extract_colors_for_image(iid, str(Path(v.path).parent))
         except Exception as exc:
             log.debug("colours of %s: %s", v.name, exc)
-    tmp = run.layout.ply.with_name(".points.tmp.ply")
-    rec.export_PLY(str(tmp))
-    atomic_write_bytes(run.layout.ply, tmp.read_bytes())
-    tmp.unlink(missing_ok=True)
+    pts = list(rec.points3D.values())
+    xyz = np.array([p.xyz for p in pts], np.float64).reshape(-1, 3)
+    rgb = np.array([p.color for p in pts], np.uint8).reshape(-1, 3)
+    try:
+        write_ply(run.layout.ply, xyz, rgb)
+    except Open3DUnavailable as exc:  # the model is still written; points.ply can be exported later
+        log.warning("points.ply not written: %s", exc)
 
 
 def write_outputs(run: RunState) -> ReconstructResult:
