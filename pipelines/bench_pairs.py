@@ -62,9 +62,9 @@ def main(argv=None) -> int:
 
     from popesfm.crop import mask_box
     from popesfm.eval.metrics import relative_pose
-    from popesfm.geometry.twoview import relative_pose as estimate_relative_pose
     from popesfm.geometry.epipolar import sampson_error
     from popesfm.geometry.rotations import rotation_angle_deg
+    from popesfm.geometry.twoview import relative_pose as estimate_relative_pose
     from popesfm.models.matchers import build_matcher
     from popesfm.sfm.config import MapperConfig, ReconstructConfig
     from popesfm.sfm.matching import match_views

@@ -7,6 +7,7 @@ Public API (imports stay light: nothing heavy and no model is loaded at import t
 * :func:`reconstruct` -- folder of photos + prompt image -> ``OUT/`` (pycolmap model, report, masks, PLY).
 * :func:`estimate_pose` -- two-view promptable pose: ``X_target = R @ X_prompt + t`` (OpenCV axes).
 """
+
 from __future__ import annotations
 
 __version__ = "0.1.0"

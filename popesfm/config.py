@@ -3,6 +3,7 @@
 Every stage module defines its own config dataclass next to its code; this module gathers them in
 :class:`Config` so one object (and one ``--set section.key=value`` flag) reaches every constant.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,8 +40,10 @@ class ModelConfig:
         """Raise ValueError (one line) for a value no backend can use."""
         c, lo = self.encoder_canvas, SAM_INPUT_LONG_SIDE  # the canvas holds the resized image
         if not isinstance(c, int) or c % 64 or not lo <= c <= SAM_INPUT_SIZE:
-            raise ValueError(f"models.encoder_canvas must be {lo}, {lo + 64}, ... or {SAM_INPUT_SIZE} (a multiple of "
-                             f"64 that holds the image resized to {lo} px), got {c!r}")
+            raise ValueError(
+                f"models.encoder_canvas must be {lo}, {lo + 64}, ... or {SAM_INPUT_SIZE} (a multiple of "
+                f"64 that holds the image resized to {lo} px), got {c!r}"
+            )
         k = self.max_keypoints
         if k is not None and (not isinstance(k, int) or k < 1):
             raise ValueError(f"models.max_keypoints must be a positive integer or null, got {k!r}")
@@ -69,20 +72,27 @@ def _coerce(value: str, current: Any) -> Any:
     return value
 
 
-def check_fields(obj: Any, ranges: dict[str, tuple[float | None, float | None]] | None = None,
-                 choices: dict[str, tuple[str, ...]] | None = None) -> None:
+def check_fields(
+    obj: Any,
+    ranges: dict[str, tuple[float | None, float | None]] | None = None,
+    choices: dict[str, tuple[str, ...]] | None = None,
+) -> None:
     """Raise ``ValueError`` (one line) for a field of ``obj`` outside its inclusive ``(low, high)`` range
     (None: open, but finite; ``math.inf``: infinity allowed, e.g. a threshold that is off) or not among its
     ``choices``; a config's ``check()`` (run by :func:`apply_overrides`)."""
     for name, (lo, hi) in (ranges or {}).items():
         v = getattr(obj, name)
-        ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and v == v
-              and (math.isfinite(v) or hi == math.inf))
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and (math.isfinite(v) or hi == math.inf)
         if not ok or (lo is not None and v < lo) or (hi is not None and v > hi):
             if hi is None and lo is not None and 0 < lo < 1e-3:  # a tiny bound stands for "> 0"
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-            want = (f"between {lo:g} and {hi:g}" if lo is not None and hi is not None else
-                    f"at least {lo:g}" if lo is not None else f"at most {hi:g}")
+            want = (
+                f"between {lo:g} and {hi:g}"
+                if lo is not None and hi is not None
+                else f"at least {lo:g}"
+                if lo is not None
+                else f"at most {hi:g}"
+            )
             raise ValueError(f"{name} must be a number {want}, got {v!r}")
     for name, allowed in (choices or {}).items():
         v = getattr(obj, name)

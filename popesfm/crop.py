@@ -1,4 +1,5 @@
 """Crops around an object box, with the crop's intrinsics (COLMAP pixel convention)."""
+
 from __future__ import annotations
 
 import cv2
@@ -18,8 +19,15 @@ def enlarge_box(box: np.ndarray, factor: float, square: bool = True, min_size: f
     return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
 
 
-def make_crop(image: np.ndarray, box: np.ndarray, K: np.ndarray | None = None, size: int | None = 512,
-              mask: np.ndarray | None = None, enlarge: float = 1.0, square: bool = True) -> Crop:
+def make_crop(
+    image: np.ndarray,
+    box: np.ndarray,
+    K: np.ndarray | None = None,
+    size: int | None = 512,
+    mask: np.ndarray | None = None,
+    enlarge: float = 1.0,
+    square: bool = True,
+) -> Crop:
     """Crop ``image`` to ``box`` (enlarged by ``enlarge``), resized so its longer side is ``size`` px.
 
     Pixels outside the image are black. The returned :class:`Crop` carries the crop's intrinsics
@@ -39,18 +47,28 @@ def make_crop(image: np.ndarray, box: np.ndarray, K: np.ndarray | None = None, s
     # the same map holds for centres: (q_cv + .5 - win0) * s - .5.
     A = np.array([[sx, 0, (0.5 - x0) * sx - 0.5], [0, sy, (0.5 - y0) * sy - 0.5]])
     interp = cv2.INTER_AREA if sx < 1 else cv2.INTER_LINEAR
-    crop_img = cv2.warpAffine(image, A, (out_w, out_h), flags=interp, borderMode=cv2.BORDER_CONSTANT,
-                              borderValue=(0, 0, 0))
+    crop_img = cv2.warpAffine(
+        image, A, (out_w, out_h), flags=interp, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0)
+    )
     crop_mask = None
     if mask is not None:
-        crop_mask = cv2.warpAffine(mask.astype(np.uint8), A, (out_w, out_h), flags=cv2.INTER_NEAREST,
-                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        crop_mask = (
+            cv2.warpAffine(
+                mask.astype(np.uint8),
+                A,
+                (out_w, out_h),
+                flags=cv2.INTER_NEAREST,
+                borderMode=cv2.BORDER_CONSTANT,
+                borderValue=0,
+            )
+            > 0
+        )
     Kc = None
     if K is not None:
         K = np.asarray(K, dtype=np.float64)
-        Kc = np.array([[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] - x0) * sx],
-                       [0, K[1, 1] * sy, (K[1, 2] - y0) * sy],
-                       [0, 0, 1.0]])
+        Kc = np.array(
+            [[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] - x0) * sx], [0, K[1, 1] * sy, (K[1, 2] - y0) * sy], [0, 0, 1.0]]
+        )
     return Crop(image=crop_img, K=Kc, box=np.array([x0, y0, x1, y1]), scale=np.array([sx, sy]), mask=crop_mask)
 
 

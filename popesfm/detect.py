@@ -47,6 +47,7 @@ docs/benchmarks.md; the other backends keep the paper's fraction with sigma 0.8 
 After the re-rank the winner's mask may be grown (``refine_mask``): SAM prompted with the winner's
 confident matches, adopted only when the new mask contains the old one and verifies at least as well.
 """
+
 from __future__ import annotations
 
 import time
@@ -145,12 +146,26 @@ class DetectConfig:
             raise ValueError(f"unknown select {self.select!r}; choose one of {', '.join(SELECT)}")
         from .config import check_fields
 
-        check_fields(self, {
-            "crop_enlarge": (1.0, None), "crop_size": (32, None), "prompt_size": (32, None), "top_k": (1, None),
-            "subject_eps": (1e-9, None), "verify_error_px": (1e-9, None), "criterion_min_matches": (1, None),
-            "min_criterion": (0.0, None), "guide_prompt_size": (32, None), "max_guided": (0, None),
-            "cluster_radius": (1e-9, 1.0), "grid_points": (0, 64), "max_proposals": (1, None),
-            "mask_dilate": (0.0, 1.0), "refine_max_growth": (1.0, None)})
+        check_fields(
+            self,
+            {
+                "crop_enlarge": (1.0, None),
+                "crop_size": (32, None),
+                "prompt_size": (32, None),
+                "top_k": (1, None),
+                "subject_eps": (1e-9, None),
+                "verify_error_px": (1e-9, None),
+                "criterion_min_matches": (1, None),
+                "min_criterion": (0.0, None),
+                "guide_prompt_size": (32, None),
+                "max_guided": (0, None),
+                "cluster_radius": (1e-9, 1.0),
+                "grid_points": (0, 64),
+                "max_proposals": (1, None),
+                "mask_dilate": (0.0, 1.0),
+                "refine_max_growth": (1.0, None),
+            },
+        )
         if self.sigma is not None:
             check_fields(self, {"sigma": (0.0, None)})
 
@@ -247,15 +262,22 @@ class Detector:
         raise ValueError(f"unknown criterion {self.criterion!r} (fraction | count | sum | inliers | auto)")
 
     # ------------------------------------------------------------------------------------------ prompt
-    def prepare_prompt(self, prompt_image: np.ndarray, K_prompt: np.ndarray | None,
-                       prompt_mask: np.ndarray | None = None) -> Crop:
+    def prepare_prompt(
+        self, prompt_image: np.ndarray, K_prompt: np.ndarray | None, prompt_mask: np.ndarray | None = None
+    ) -> Crop:
         """The prompt resized to ``prompt_size`` (longer side) with its K and object mask."""
         cfg = self.config
         h, w = prompt_image.shape[:2]
         if prompt_mask is not None and np.asarray(prompt_mask).shape != (h, w):
             raise DetectionError(f"prompt mask has shape {np.asarray(prompt_mask).shape}, prompt image {(h, w)}")
-        pc = make_crop(prompt_image, np.array([0.0, 0.0, w, h]), K=K_prompt, size=cfg.prompt_size,
-                       mask=None if prompt_mask is None else np.asarray(prompt_mask, bool), square=False)
+        pc = make_crop(
+            prompt_image,
+            np.array([0.0, 0.0, w, h]),
+            K=K_prompt,
+            size=cfg.prompt_size,
+            mask=None if prompt_mask is None else np.asarray(prompt_mask, bool),
+            square=False,
+        )
         if pc.mask is None:
             if cfg.prompt_mask == "segment":
                 ph, pw = pc.image.shape[:2]
@@ -294,8 +316,13 @@ class Detector:
             seconds["guide_colour"] = time.perf_counter() - t0
         if cfg.guide_matches:
             t0 = time.perf_counter()
-            small = make_crop(pc.image, np.array([0.0, 0.0, pc.image.shape[1], pc.image.shape[0]]),
-                              size=cfg.guide_prompt_size, mask=pc.mask, square=False)
+            small = make_crop(
+                pc.image,
+                np.array([0.0, 0.0, pc.image.shape[1], pc.image.shape[0]]),
+                size=cfg.guide_prompt_size,
+                mask=pc.mask,
+                square=False,
+            )
             m = self._guide_matcher().match(small.image, target, small.mask, None)
             seconds["guide_match"] = time.perf_counter() - t0
             if len(m):
@@ -329,8 +356,11 @@ class Detector:
         seg = self.models.segmenter
         fp = seg.image_features(pc.image)  # (C, hp, wp)
         hp, wp = fp.shape[1:]
-        cm = cv2.resize(pc.mask.astype(np.uint8), (wp, hp), interpolation=cv2.INTER_AREA) > 0 \
-            if pc.mask is not None else np.ones((hp, wp), bool)
+        cm = (
+            cv2.resize(pc.mask.astype(np.uint8), (wp, hp), interpolation=cv2.INTER_AREA) > 0
+            if pc.mask is not None
+            else np.ones((hp, wp), bool)
+        )
         if not cm.any():
             cm[:] = True
         P = fp[:, cm].T
@@ -364,8 +394,7 @@ class Detector:
         props = sorted(props, key=lambda p: -p.score)[: cfg.max_proposals]
         return props
 
-    def _refine(self, prompt: Crop, target: np.ndarray, K_target, prop: Proposal, crop: Crop, m: Matches,
-                sig: float):
+    def _refine(self, prompt: Crop, target: np.ndarray, K_target, prop: Proposal, crop: Crop, m: Matches, sig: float):
         """Grow the winner's mask to the whole object: SAM prompted with the winner's confident matches.
 
         SAM often proposes one part of an object (a face of a box, one colour of a two-colour object); the
@@ -390,8 +419,9 @@ class Detector:
             return None
         if (new.mask & prop.mask).sum() < 0.8 * old_area:
             return None
-        c = make_crop(target, new.box, K=K_target, size=cfg.crop_size, mask=new.mask, enlarge=cfg.crop_enlarge,
-                      square=True)
+        c = make_crop(
+            target, new.box, K=K_target, size=cfg.crop_size, mask=new.mask, enlarge=cfg.crop_enlarge, square=True
+        )
         m2 = self._match(prompt, c.image, c.mask)
         crit_old = self.criterion_value(m)
         crit = self.criterion_value(m2)
@@ -411,9 +441,16 @@ class Detector:
         return prop, g
 
     # ------------------------------------------------------------------------------------------ main
-    def detect(self, prompt_image: np.ndarray, prompt_mask: np.ndarray | None, target_image: np.ndarray,
-               K_prompt: np.ndarray | None = None, K_target: np.ndarray | None = None,
-               prompt: Crop | None = None, matches: bool = True) -> Detection:
+    def detect(
+        self,
+        prompt_image: np.ndarray,
+        prompt_mask: np.ndarray | None,
+        target_image: np.ndarray,
+        K_prompt: np.ndarray | None = None,
+        K_target: np.ndarray | None = None,
+        prompt: Crop | None = None,
+        matches: bool = True,
+    ) -> Detection:
         """Find the prompted object in ``target_image``.
 
         ``prompt_image`` (H, W, 3) uint8 RGB: a tight view of the object; ``prompt_mask``: its (H, W) bool
@@ -443,31 +480,53 @@ class Detector:
                 hi = np.percentile(m.kpts1, 95, axis=0)
                 box = np.array([lo[0], lo[1], hi[0], hi[1]])
             seconds["total"] = time.perf_counter() - t_all
-            return Detection("ok" if len(m) else "failed", "" if len(m) else "no matches between prompt and target",
-                             box=box, crop=full_crop, prompt_crop=prompt, matches=m, seconds=seconds,
-                             score=float(len(m)))
+            return Detection(
+                "ok" if len(m) else "failed",
+                "" if len(m) else "no matches between prompt and target",
+                box=box,
+                crop=full_crop,
+                prompt_crop=prompt,
+                matches=m,
+                seconds=seconds,
+                score=float(len(m)),
+            )
 
         props = self._proposals(prompt, target_image, seconds)
         if not props:
             seconds["total"] = time.perf_counter() - t_all
-            return Detection("failed", "no object proposals in the target image", prompt_crop=prompt,
-                             seconds=seconds)
+            return Detection("failed", "no object proposals in the target image", prompt_crop=prompt, seconds=seconds)
 
         t0 = time.perf_counter()
         q = self.prompt_embedding(prompt)
-        emb = np.asarray(self.models.descriptor.embed_regions(target_image, [p.mask for p in props],
-                                                               [p.box for p in props]), np.float32)
+        emb = np.asarray(
+            self.models.descriptor.embed_regions(target_image, [p.mask for p in props], [p.box for p in props]),
+            np.float32,
+        )
         glob = emb @ q
         seconds["retrieve"] = time.perf_counter() - t0
         rows: list[dict[str, Any]] = [
-            {"box": [float(v) for v in p.box], "score": float(p.score), "global": float(g), "criterion": None,
-             "num_matches": None} for p, g in zip(props, glob)]
+            {
+                "box": [float(v) for v in p.box],
+                "score": float(p.score),
+                "global": float(g),
+                "criterion": None,
+                "num_matches": None,
+            }
+            for p, g in zip(props, glob)
+        ]
         crops: dict[int, Crop] = {}
 
         def crop(i: int) -> Crop:
             if i not in crops:
-                crops[i] = make_crop(target_image, props[i].box, K=K_target, size=cfg.crop_size, mask=props[i].mask,
-                                     enlarge=cfg.crop_enlarge, square=True)
+                crops[i] = make_crop(
+                    target_image,
+                    props[i].box,
+                    K=K_target,
+                    size=cfg.crop_size,
+                    mask=props[i].mask,
+                    enlarge=cfg.crop_enlarge,
+                    square=True,
+                )
             return crops[i]
 
         order = np.argsort(-glob)
@@ -484,9 +543,16 @@ class Detector:
                 if union is not None and union[1] >= glob[top[k]]:
                     k2, subj2, sur2 = choose_subject([props[i].mask for i in top] + [union[0].mask], cfg.subject_eps)
                     props.append(union[0])
-                    rows.append({"box": [float(v) for v in union[0].box], "score": float(union[0].score),
-                                 "global": float(union[1]), "criterion": None, "num_matches": None,
-                                 "union_of": top})
+                    rows.append(
+                        {
+                            "box": [float(v) for v in union[0].box],
+                            "score": float(union[0].score),
+                            "global": float(union[1]),
+                            "criterion": None,
+                            "num_matches": None,
+                            "union_of": top,
+                        }
+                    )
                     glob = np.append(glob, np.float32(union[1]))
                     top, k, subj, surrounds = top + [len(props) - 1], k2, subj2, sur2
             for i, sc, sr in zip(top, subj, surrounds):
@@ -527,10 +593,23 @@ class Detector:
                 rows[best]["refined_criterion"] = crit
             seconds["refine"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_all
-        det = Detection("ok", "", box=box, mask=mask, crop=wcrop, prompt_crop=prompt, matches=best_m,
-                        proposals=rows, chosen=best, score=best_crit, seconds=seconds, candidates=cands)
+        det = Detection(
+            "ok",
+            "",
+            box=box,
+            mask=mask,
+            crop=wcrop,
+            prompt_crop=prompt,
+            matches=best_m,
+            proposals=rows,
+            chosen=best,
+            score=best_crit,
+            seconds=seconds,
+            candidates=cands,
+        )
         if cfg.mode == "full" and cfg.select == "rerank" and best_crit < cfg.min_criterion:
             det.status = "failed"
-            det.reason = (f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} "
-                          f"< {cfg.min_criterion:g}")
+            det.reason = (
+                f"no proposal resembles the prompt: best re-rank criterion {best_crit:.2f} < {cfg.min_criterion:g}"
+            )
         return det

@@ -1,11 +1,12 @@
 """The one place that chooses the torch device: cuda when available, else cpu."""
+
 from __future__ import annotations
 
 import functools
 import os
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def get_device(requested: str | None = None) -> str:
     """Return ``"cuda"`` when a GPU is usable (unless ``requested`` / ``POPESFM_DEVICE`` says otherwise), else
     ``"cpu"``."""

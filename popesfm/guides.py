@@ -6,6 +6,7 @@ its automatic grid: :func:`colour_peaks` (peaks of the back-projection of the pr
 the local maxima of a 2-D score map (also of the SAM-feature similarity guide).  Points are in COLMAP pixel
 coordinates of the target.
 """
+
 from __future__ import annotations
 
 import cv2
@@ -20,7 +21,7 @@ def clusters(pts: np.ndarray, weights: np.ndarray, radius: float, max_n: int) ->
     if len(pts) == 0:
         return np.zeros((0, 2))
     d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
-    near = d2 <= radius ** 2
+    near = d2 <= radius**2
     alive = np.ones(len(pts), bool)
     out: list[np.ndarray] = []
     while alive.any() and len(out) < max_n:
@@ -49,12 +50,13 @@ def peaks(heat: np.ndarray, max_n: int, min_dist: int = 2) -> list[tuple[int, in
         if not np.isfinite(v) or v <= -1e8:
             break
         out.append((r, c, v))
-        h[max(0, r - min_dist):r + min_dist + 1, max(0, c - min_dist):c + min_dist + 1] = -1e9
+        h[max(0, r - min_dist) : r + min_dist + 1, max(0, c - min_dist) : c + min_dist + 1] = -1e9
     return out
 
 
-def colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int,
-                  spread: bool = False) -> np.ndarray:
+def colour_peaks(
+    prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray, max_n: int, spread: bool = False
+) -> np.ndarray:
     """Peaks (COLMAP points) of the back-projection of the prompt object's hue/saturation histogram.
 
     Each bin's value is the likelihood ratio between the prompt's object pixels and the whole target
@@ -84,7 +86,10 @@ def colour_peaks(prompt: np.ndarray, mask: np.ndarray | None, target: np.ndarray
     pk = peaks(small, max_n, min_dist=3)
     wide = max(3, int(round(max(target.shape[:2]) / (10 * cell))))
     if spread and wide > 3:
-        pk += [q for q in peaks(small, max_n, min_dist=wide)
-               if all(max(abs(q[0] - r), abs(q[1] - c)) > 3 for r, c, _ in pk)]
+        pk += [
+            q
+            for q in peaks(small, max_n, min_dist=wide)
+            if all(max(abs(q[0] - r), abs(q[1] - c)) > 3 for r, c, _ in pk)
+        ]
     sx, sy = bp.shape[1] / small.shape[1], bp.shape[0] / small.shape[0]
     return np.array([[(c + 0.5) * sx, (r + 0.5) * sy] for r, c, v in pk if v > 0]).reshape(-1, 2)

@@ -4,6 +4,7 @@ Images are read lazily (one at a time, on demand) and returned as RGB uint8 arra
 RGBA and palette images are converted; EXIF orientation is honoured. Bad files raise :class:`ImageError`
 with a one-line message naming the file.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -45,7 +46,8 @@ def list_image_entries(folder: Path | str) -> tuple[list[Path], list[tuple[str, 
             st = os.stat(p)
         except OSError as exc:
             why = {errno.ELOOP: "a symbolic-link loop", errno.ENOENT: "a broken symbolic link"}.get(
-                exc.errno, exc.strerror or str(exc))
+                exc.errno, exc.strerror or str(exc)
+            )
             skipped.append((p.name, f"skipped: {why}"))
             continue
         if stat.S_ISREG(st.st_mode):
@@ -117,9 +119,7 @@ def load_image(path: Path | str, with_alpha: bool = False):
                 arr = arr[:, :, :3].copy()
                 if not alpha.all():  # composite on black so transparent areas carry no texture
                     arr[~alpha] = 0
-            elif im.mode in ("I;16", "I;16B", "I;16L", "I"):
-                arr = _to_rgb_uint8(np.asarray(im))
-            elif im.mode == "F":
+            elif im.mode in ("I;16", "I;16B", "I;16L", "I") or im.mode == "F":
                 arr = _to_rgb_uint8(np.asarray(im))
             else:
                 arr = np.asarray(im.convert("RGB"))
@@ -128,8 +128,10 @@ def load_image(path: Path | str, with_alpha: bool = False):
     except UnidentifiedImageError:
         raise ImageError(f"not an image (or an unsupported format): {path}") from None
     except Image.DecompressionBombError:
-        raise ImageError(f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
-                         f"corrupt, or downscale it first): {path}") from None
+        raise ImageError(
+            f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
+            f"corrupt, or downscale it first): {path}"
+        ) from None
     except (OSError, SyntaxError, ValueError, EOFError, MemoryError) as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise ImageError(f"cannot read image {path}: {msg}") from None
@@ -157,8 +159,10 @@ def image_size(path: Path | str) -> tuple[int, int]:
     except UnidentifiedImageError:
         raise ImageError(f"not an image (or an unsupported format): {path}") from None
     except Image.DecompressionBombError:
-        raise ImageError(f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
-                         f"corrupt, or downscale it first): {path}") from None
+        raise ImageError(
+            f"image too large (its header claims over {Image.MAX_IMAGE_PIXELS} pixels; "
+            f"corrupt, or downscale it first): {path}"
+        ) from None
     except FileNotFoundError:
         raise ImageError(f"image not found: {path}") from None
     except (OSError, SyntaxError, ValueError, EOFError) as exc:
@@ -181,8 +185,10 @@ def _quiet_open(path: Path | str):
 
 def _check_pixels(w: int, h: int, path: Path | str) -> None:
     if w * h > MAX_IMAGE_PIXELS:
-        raise ImageError(f"image too large ({w}x{h}, {w * h / 1e6:.0f} megapixels; the limit is "
-                         f"{MAX_IMAGE_PIXELS / 1e6:.0f}): downscale it, e.g. to 6000 px on the longer side: {path}")
+        raise ImageError(
+            f"image too large ({w}x{h}, {w * h / 1e6:.0f} megapixels; the limit is "
+            f"{MAX_IMAGE_PIXELS / 1e6:.0f}): downscale it, e.g. to 6000 px on the longer side: {path}"
+        )
 
 
 def exif_focal_px(path: Path | str) -> float | None:
@@ -230,7 +236,7 @@ class Intrinsics:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
 
     @staticmethod
-    def from_K(K: np.ndarray, source: str = "given") -> "Intrinsics":
+    def from_K(K: np.ndarray, source: str = "given") -> Intrinsics:
         K = np.asarray(K, dtype=np.float64)
         return Intrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], source)
 
@@ -271,13 +277,17 @@ def check_intrinsics(intr: Intrinsics, width: int, height: int, what: str, crop:
     lo, hi = FOCAL_RANGE[0] / wide, FOCAL_RANGE[1] * wide
     for name, f in (("fx", intr.fx), ("fy", intr.fy)):
         if not lo * long_side <= f <= hi * long_side:
-            raise ValueError(f"{what}: {name} = {f:g} px is not a focal length of a {width}x{height} image "
-                             f"(expected {lo * long_side:g} to {hi * long_side:g} px)")
+            raise ValueError(
+                f"{what}: {name} = {f:g} px is not a focal length of a {width}x{height} image "
+                f"(expected {lo * long_side:g} to {hi * long_side:g} px)"
+            )
     m = PRINCIPAL_MARGIN * wide
     for name, c, side in (("cx", intr.cx, width), ("cy", intr.cy, height)):
         if not -m * side <= c <= (1 + m) * side:
-            raise ValueError(f"{what}: {name} = {c:g} px is not near a {width}x{height} image (expected "
-                             f"{-m * side:g} to {(1 + m) * side:g} px)")
+            raise ValueError(
+                f"{what}: {name} = {c:g} px is not near a {width}x{height} image (expected "
+                f"{-m * side:g} to {(1 + m) * side:g} px)"
+            )
 
 
 def intrinsics_prior(path: Path | str | None, width: int, height: int) -> Intrinsics:
@@ -344,8 +354,10 @@ def import_open3d():
         import open3d as o3d  # noqa: PLC0415
     except OSError as e:  # e.g. "libusb-1.0.so.0: cannot open shared object file"
         if "libusb" in str(e):
-            raise Open3DUnavailable("open3d needs the system library libusb-1.0: install it "
-                              "(Debian/Ubuntu: sudo apt-get install libusb-1.0-0)") from None
+            raise Open3DUnavailable(
+                "open3d needs the system library libusb-1.0: install it "
+                "(Debian/Ubuntu: sudo apt-get install libusb-1.0-0)"
+            ) from None
         raise Open3DUnavailable(f"open3d cannot be loaded: {str(e).splitlines()[0]}") from None
     except ImportError as e:
         raise Open3DUnavailable(f"open3d is not installed ({e}); pip install open3d") from None
@@ -370,8 +382,14 @@ def write_ply(path: Path | str, xyz: np.ndarray, rgb: np.ndarray | None = None) 
     try:
         if len(xyz) == 0:  # open3d refuses to write an empty cloud: the header alone is the same file
             props = ["x", "y", "z"] if cols is None else ["x", "y", "z", "red", "green", "blue"]
-            header = ["ply", "format binary_little_endian 1.0", "element vertex 0",
-                      *(f"property {'float' if p in 'xyz' else 'uchar'} {p}" for p in props), "end_header", ""]
+            header = [
+                "ply",
+                "format binary_little_endian 1.0",
+                "element vertex 0",
+                *(f"property {'float' if p in 'xyz' else 'uchar'} {p}" for p in props),
+                "end_header",
+                "",
+            ]
             tmp.write_bytes("\n".join(header).encode("ascii"))
         else:
             o3d = import_open3d()

@@ -14,13 +14,15 @@ each image's own pixels (the prompt as given, the full target).  Whatever goes w
 K, no proposal, too few matches or inliers) gives ``status="failed"`` and a one-line ``reason``; nothing raises except a
 missing model weight (:class:`popesfm.models.weights.MissingWeightsError`, raised by :func:`load_models`).
 """
+
 from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -31,8 +33,18 @@ from .models.loading import Models
 from .models.loading import load_models as _load_models
 from .types import Matches, PoseResult
 
-__all__ = ["PoseConfig", "load_models", "estimate_pose", "estimate_pose_batch", "run_pairs_file",
-           "read_pairs", "save_visualisation", "pose_from_detection", "default_K", "DEFAULT_MATCHER"]
+__all__ = [
+    "PoseConfig",
+    "load_models",
+    "estimate_pose",
+    "estimate_pose_batch",
+    "run_pairs_file",
+    "read_pairs",
+    "save_visualisation",
+    "pose_from_detection",
+    "default_K",
+    "DEFAULT_MATCHER",
+]
 
 # Matcher of the pose task: XFeat* (semi-dense) was the most accurate offline matcher on the LM-O pairs and
 # among the fastest on a CPU (pipelines/lmo.py; docs/benchmarks.md, "Two-view pose on LINEMOD-Occluded").
@@ -128,9 +140,16 @@ def _failed(reason: str, seconds: dict[str, float] | None = None, **kw: Any) -> 
 
 
 # ------------------------------------------------------------------------------------------ main
-def estimate_pose(prompt: Any, target: Any, K_prompt: Any = None, K_target: Any = None,
-                  config: PoseConfig | None = None, models: Models | None = None,
-                  prompt_mask: np.ndarray | None = None, detector: Detector | None = None) -> PoseResult:
+def estimate_pose(
+    prompt: Any,
+    target: Any,
+    K_prompt: Any = None,
+    K_target: Any = None,
+    config: PoseConfig | None = None,
+    models: Models | None = None,
+    prompt_mask: np.ndarray | None = None,
+    detector: Detector | None = None,
+) -> PoseResult:
     """Relative pose of the target camera w.r.t. the prompt camera: ``X_target = R @ X_prompt + t``.
 
     ``prompt`` / ``target``: image paths or (H, W, 3) uint8 RGB arrays; the prompt is a tight view of the
@@ -163,8 +182,10 @@ def estimate_pose(prompt: Any, target: Any, K_prompt: Any = None, K_target: Any 
         ph, pw = p_img.shape[:2]
         th, tw = t_img.shape[:2]
         if ph * pw > th * tw and ph >= th and pw >= tw:
-            raise ValueError(f"the prompt ({pw}x{ph}) is larger than the target ({tw}x{th}); the prompt must be "
-                             "a tight view of the object, the target the scene")
+            raise ValueError(
+                f"the prompt ({pw}x{ph}) is larger than the target ({tw}x{th}); the prompt must be "
+                "a tight view of the object, the target the scene"
+            )
         if prompt_mask is not None:
             prompt_mask = np.asarray(prompt_mask, bool)
             if prompt_mask.shape != (ph, pw):
@@ -186,8 +207,13 @@ def estimate_pose(prompt: Any, target: Any, K_prompt: Any = None, K_target: Any 
     return _finish(det, Kp, Kt, cfg, seconds, t_all, warnings)
 
 
-def pose_from_detection(det: Detection, K_prompt: np.ndarray, K_target: np.ndarray,
-                        config: PoseConfig | None = None, candidate: int | None = None) -> PoseResult:
+def pose_from_detection(
+    det: Detection,
+    K_prompt: np.ndarray,
+    K_target: np.ndarray,
+    config: PoseConfig | None = None,
+    candidate: int | None = None,
+) -> PoseResult:
     """The pose (``X_target = R @ X_prompt + t``) from a :class:`~popesfm.detect.Detection`: from its winner,
     or from the re-ranked proposal ``candidate`` (an index of ``det.candidates``; e.g. the global top-1 for
     the global-only ablation without detecting twice)."""
@@ -195,8 +221,10 @@ def pose_from_detection(det: Detection, K_prompt: np.ndarray, K_target: np.ndarr
 
     if candidate is not None and candidate != det.chosen:
         if candidate not in det.candidates:
-            raise ValueError(f"proposal {candidate} was not matched to the prompt (matched: "
-                             f"{sorted(det.candidates) or 'none'}); only re-ranked proposals have a pose")
+            raise ValueError(
+                f"proposal {candidate} was not matched to the prompt (matched: "
+                f"{sorted(det.candidates) or 'none'}); only re-ranked proposals have a pose"
+            )
         crop, m = det.candidates[candidate]
         det = copy.copy(det)
         det.crop, det.matches, det.chosen = crop, m, candidate
@@ -205,12 +233,26 @@ def pose_from_detection(det: Detection, K_prompt: np.ndarray, K_target: np.ndarr
         crit = det.proposals[candidate]["criterion"]
         det.score = float(crit if crit is not None else det.proposals[candidate]["global"])
         det.status, det.reason = "ok", ""
-    return _finish(det, np.asarray(K_prompt, np.float64), np.asarray(K_target, np.float64), config or PoseConfig(),
-                   {}, time.perf_counter(), [])
+    return _finish(
+        det,
+        np.asarray(K_prompt, np.float64),
+        np.asarray(K_target, np.float64),
+        config or PoseConfig(),
+        {},
+        time.perf_counter(),
+        [],
+    )
 
 
-def _finish(det: Detection, Kp: np.ndarray, Kt: np.ndarray, cfg: PoseConfig, seconds: dict[str, float],
-            t_all: float, warnings: list[str]) -> PoseResult:
+def _finish(
+    det: Detection,
+    Kp: np.ndarray,
+    Kt: np.ndarray,
+    cfg: PoseConfig,
+    seconds: dict[str, float],
+    t_all: float,
+    warnings: list[str],
+) -> PoseResult:
     seconds.update({k: v for k, v in det.seconds.items() if k != "total"})
     res = PoseResult(status="failed", box=det.box, mask=det.mask, score=float(det.score), proposals=det.proposals)
     warn = "; ".join(warnings)
@@ -280,11 +322,11 @@ def read_pairs(path: str | Path) -> list[dict[str, Any]]:
         raise ValueError(f"pairs file {path} is not valid JSON: {exc}") from None
     pairs = data.get("pairs") if isinstance(data, dict) else None
     if not isinstance(pairs, list):
-        raise ValueError(f"pairs file {path} must be an object with a list \"pairs\"")
+        raise ValueError(f'pairs file {path} must be an object with a list "pairs"')
     out = []
     for i, p in enumerate(pairs):
         if not isinstance(p, dict) or "prompt" not in p or "target" not in p:
-            raise ValueError(f"pair {i} of {path} needs at least \"prompt\" and \"target\"")
+            raise ValueError(f'pair {i} of {path} needs at least "prompt" and "target"')
         q = dict(p)
         q.setdefault("id", str(i))
         for key in ("prompt", "target", "prompt_mask"):
@@ -297,19 +339,27 @@ def read_pairs(path: str | Path) -> list[dict[str, Any]]:
 
 def _result_row(pair_id: Any, res: PoseResult) -> dict[str, Any]:
     return {
-        "id": pair_id, "status": res.status, "reason": res.reason,
+        "id": pair_id,
+        "status": res.status,
+        "reason": res.reason,
         "R": None if res.R is None else np.asarray(res.R).tolist(),
         "t": None if res.t is None else np.asarray(res.t).ravel().tolist(),
         "box": None if res.box is None else [float(v) for v in res.box],
-        "score": float(res.score), "num_matches": int(res.num_matches), "num_inliers": int(res.num_inliers),
-        "model": res.model, "metric": bool(res.metric),
+        "score": float(res.score),
+        "num_matches": int(res.num_matches),
+        "num_inliers": int(res.num_inliers),
+        "model": res.model,
+        "metric": bool(res.metric),
         "seconds": {k: round(float(v), 4) for k, v in res.seconds.items()},
     }
 
 
-def estimate_pose_batch(pairs: Sequence[dict[str, Any]], config: PoseConfig | None = None,
-                        models: Models | None = None, progress: bool | Callable[[int, int], None] = True
-                        ) -> list[PoseResult]:
+def estimate_pose_batch(
+    pairs: Sequence[dict[str, Any]],
+    config: PoseConfig | None = None,
+    models: Models | None = None,
+    progress: bool | Callable[[int, int], None] = True,
+) -> list[PoseResult]:
     """:func:`estimate_pose` over pairs (dicts with prompt, target, prompt_K, target_K, optional
     prompt_mask, object_size), loading the models once.  A pair that fails is a failed result with its
     reason; the batch never stops on one pair.  ``progress``: a rich progress bar on stderr (True; removed
@@ -353,8 +403,16 @@ def _batch_pair(p: dict[str, Any], cfg: PoseConfig, models: Models, detector: De
         except ImageError as exc:
             return _failed(f"prompt_mask: {exc}")
     try:
-        return estimate_pose(p["prompt"], p["target"], p.get("prompt_K"), p.get("target_K"), config=pc,
-                             models=models, prompt_mask=mask, detector=detector)
+        return estimate_pose(
+            p["prompt"],
+            p["target"],
+            p.get("prompt_K"),
+            p.get("target_K"),
+            config=pc,
+            models=models,
+            prompt_mask=mask,
+            detector=detector,
+        )
     except Exception as exc:  # one bad pair never stops the batch
         from .models.weights import MissingWeightsError
 
@@ -363,8 +421,13 @@ def _batch_pair(p: dict[str, Any], cfg: PoseConfig, models: Models, detector: De
         return _failed(f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}")
 
 
-def run_pairs_file(pairs_json: str | Path, out_json: str | Path, config: PoseConfig | None = None,
-                   models: Models | None = None, progress: bool = True) -> list[dict[str, Any]]:
+def run_pairs_file(
+    pairs_json: str | Path,
+    out_json: str | Path,
+    config: PoseConfig | None = None,
+    models: Models | None = None,
+    progress: bool = True,
+) -> list[dict[str, Any]]:
     """Read PAIRS.json, estimate every pair, write RESULTS.json (same order); returns the result rows.
 
     RESULTS.json: ``{"results": [{"id", "status": "ok"|"failed", "reason", "R": 3x3, "t": 3,
@@ -382,8 +445,9 @@ def run_pairs_file(pairs_json: str | Path, out_json: str | Path, config: PoseCon
 
 
 # ------------------------------------------------------------------------------------------ pictures
-def save_visualisation(res: PoseResult, prompt: np.ndarray, target: np.ndarray, out_dir: str | Path,
-                       stem: str = "pose") -> list[Path]:
+def save_visualisation(
+    res: PoseResult, prompt: np.ndarray, target: np.ndarray, out_dir: str | Path, stem: str = "pose"
+) -> list[Path]:
     """Write ``STEM_proposals.png`` (every proposal box, retrieval rank and criterion; the chosen one
     thick), ``STEM_mask.png`` (the retrieved mask over the target) and ``STEM_matches.png`` (prompt |
     target with the matches: inliers green, outliers red).  Returns the paths written."""
@@ -395,8 +459,10 @@ def save_visualisation(res: PoseResult, prompt: np.ndarray, target: np.ndarray, 
     tgt = cv2.cvtColor(np.ascontiguousarray(target), cv2.COLOR_RGB2BGR)
     vis = tgt.copy()
     # retrieval rank over the segmenter's proposals (the subject choice's union candidate is not one of them)
-    order = sorted((i for i in range(len(res.proposals)) if "union_of" not in res.proposals[i]),
-                   key=lambda i: -res.proposals[i]["global"])
+    order = sorted(
+        (i for i in range(len(res.proposals)) if "union_of" not in res.proposals[i]),
+        key=lambda i: -res.proposals[i]["global"],
+    )
     order += [i for i in range(len(res.proposals)) if "union_of" in res.proposals[i]]
     for rank, i in enumerate(order):
         p = res.proposals[i]
@@ -408,8 +474,9 @@ def save_visualisation(res: PoseResult, prompt: np.ndarray, target: np.ndarray, 
         label = ("union" if "union_of" in p else f"#{rank + 1}") + f" g{p['global']:.2f}"
         label += f" c{p['criterion']:.2f}" if p["criterion"] is not None else ""
         label += f" s{p['subject']:.2f}" if "subject" in p else ""
-        cv2.putText(vis, label, (int(b[0]), max(10, int(b[1]) - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, col, 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            vis, label, (int(b[0]), max(10, int(b[1]) - 3)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, col, 1, cv2.LINE_AA
+        )
     path = out_dir / f"{stem}_proposals.png"
     cv2.imwrite(str(path), vis)
     written.append(path)

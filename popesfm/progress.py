@@ -4,6 +4,7 @@
 ``sfm``: this module sits in the bottom layer); the live viewer is another observer, and
 :class:`popesfm.sfm.observer.CompositeObserver` forwards to both.
 """
+
 from __future__ import annotations
 
 import sys
@@ -27,8 +28,14 @@ class ProgressObserver:
         if sys.stderr.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self._progress = Progress(TextColumn("registered"), BarColumn(), MofNCompleteColumn(),
-                                      TimeElapsedColumn(), TextColumn("{task.description}"), transient=False)
+            self._progress = Progress(
+                TextColumn("registered"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TextColumn("{task.description}"),
+                transient=False,
+            )
             self._progress.start()
             self._task = self._progress.add_task("start", total=self.total)
         else:
@@ -51,13 +58,17 @@ class ProgressObserver:
         if self._progress is not None:
             self._progress.update(self._task, completed=reg)
         else:
-            print(f"popesfm: registered {reg}/{self.total}, {report.get('totals', {}).get('points', 0)} points",
-                  file=sys.stderr, flush=True)
+            print(
+                f"popesfm: registered {reg}/{self.total}, {report.get('totals', {}).get('points', 0)} points",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def on_finish(self, report: dict) -> None:
         if self._progress is not None:
-            self._progress.update(self._task, completed=report.get("totals", {}).get("registered", 0),
-                                  description="done")
+            self._progress.update(
+                self._task, completed=report.get("totals", {}).get("registered", 0), description="done"
+            )
             self._progress.stop()
             self._progress = None
 

@@ -6,6 +6,7 @@ centroid from the image centre, :func:`centre_distance`) among the masks that do
 candidate (the ground or table around the object).  Measured in docs/benchmarks.md, "Choosing the object
 among the proposals".
 """
+
 from __future__ import annotations
 
 import cv2

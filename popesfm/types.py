@@ -12,6 +12,7 @@ Conventions used everywhere in popesfm
   (``cam_from_world``).  A relative pose (R, t) maps prompt-camera coordinates to target-camera
   coordinates: ``X_target = R @ X_prompt + t``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -64,7 +65,7 @@ class Matches:
         return len(self.kpts0)
 
     @staticmethod
-    def empty() -> "Matches":
+    def empty() -> Matches:
         return Matches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0,)))
 
 

@@ -4,6 +4,7 @@ No browser download, no driver: ``chromium --headless --remote-debugging-port=0`
 networking off, and this module talks to its page target through a websocket (``websockets`` is a viser
 dependency).  WebGL is rendered by SwiftShader (``--disable-gpu`` / ``--enable-unsafe-swiftshader``).
 """
+
 from __future__ import annotations
 
 import base64
@@ -36,11 +37,26 @@ def find_chromium() -> str | None:
 
 
 CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-    "--disable-quic", "--no-first-run", "--no-default-browser-check", "--disable-background-networking",
-    "--disable-component-update", "--disable-sync", "--disable-extensions", "--disable-default-apps",
-    "--disable-dev-shm-usage", "--mute-audio", "--hide-scrollbars", "--metrics-recording-only",
-    "--password-store=basic", "--use-mock-keychain", "--disable-features=Translate,MediaRouter,OptimizationHints",
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-quic",
+    "--no-first-run",
+    "--no-default-browser-check",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-extensions",
+    "--disable-default-apps",
+    "--disable-dev-shm-usage",
+    "--mute-audio",
+    "--hide-scrollbars",
+    "--metrics-recording-only",
+    "--password-store=basic",
+    "--use-mock-keychain",
+    "--disable-features=Translate,MediaRouter,OptimizationHints",
 ]
 
 
@@ -55,9 +71,18 @@ class Browser:
         self._ids = itertools.count(1)
         self._tmp = tempfile.mkdtemp(prefix="popesfm-chromium-")
         self.proc = subprocess.Popen(
-            [self.binary, *CHROMIUM_FLAGS, f"--user-data-dir={self._tmp}", f"--window-size={width},{height}",
-             "--remote-debugging-address=127.0.0.1", "--remote-debugging-port=0", "about:blank"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            [
+                self.binary,
+                *CHROMIUM_FLAGS,
+                f"--user-data-dir={self._tmp}",
+                f"--window-size={width},{height}",
+                "--remote-debugging-address=127.0.0.1",
+                "--remote-debugging-port=0",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         try:
             self._connect()
         except BaseException:
@@ -89,8 +114,13 @@ class Browser:
         self.ws = connect(page["webSocketDebuggerUrl"], max_size=None, open_timeout=self.timeout)
         self.send("Page.enable")
         self.send("Runtime.enable")
-        self.send("Emulation.setDeviceMetricsOverride", width=self.width, height=self.height,
-                  deviceScaleFactor=1, mobile=False)
+        self.send(
+            "Emulation.setDeviceMetricsOverride",
+            width=self.width,
+            height=self.height,
+            deviceScaleFactor=1,
+            mobile=False,
+        )
 
     def send(self, method: str, **params):
         """One DevTools command; returns its result (events in between are dropped)."""
@@ -132,9 +162,11 @@ class Browser:
 
     def click_text(self, text: str, selector: str = "button") -> bool:
         """Click the first ``selector`` element whose text contains ``text``; True when one was found."""
-        js = (f"(() => {{ const t = {json.dumps(text)}; for (const e of document.querySelectorAll("
-              f"{json.dumps(selector)})) {{ if (e.innerText.includes(t)) {{ e.scrollIntoView(); e.click(); "
-              f"return true; }} }} return false; }})()")
+        js = (
+            f"(() => {{ const t = {json.dumps(text)}; for (const e of document.querySelectorAll("
+            f"{json.dumps(selector)})) {{ if (e.innerText.includes(t)) {{ e.scrollIntoView(); e.click(); "
+            f"return true; }} }} return false; }})()"
+        )
         return bool(self.evaluate(js))
 
     def screenshot(self, path: str | Path | None = None) -> np.ndarray:
@@ -162,7 +194,7 @@ class Browser:
                 self.proc.wait(timeout=5)
         shutil.rmtree(self._tmp, ignore_errors=True)
 
-    def __enter__(self) -> "Browser":
+    def __enter__(self) -> Browser:
         return self
 
     def __exit__(self, *exc) -> None:

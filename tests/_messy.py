@@ -5,6 +5,7 @@ The views are rewritten as grayscale, RGBA, 16-bit, palette, EXIF-rotated JPEG a
 own camera), and the folder gets a text file, a fake PNG, a truncated JPEG and PNG, an all-black and an
 all-white frame and a byte-identical duplicate.
 """
+
 from __future__ import annotations
 
 import io
@@ -24,8 +25,9 @@ def kstr(K) -> str:
 
 def run_cli(args, cwd, timeout=300, env=None):
     """``python -m popesfm ARGS`` in a subprocess: (exit code, stdout, stderr)."""
-    p = subprocess.run([sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True,
-                       timeout=timeout, env=env)
+    p = subprocess.run(
+        [sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
+    )
     return p.returncode, p.stdout, p.stderr
 
 
@@ -56,8 +58,9 @@ def messy_folder(root: Path):
     Image.fromarray(rgb["004.png"]).convert("P", palette=Image.ADAPTIVE, colors=256).save(images / "004.png")
     exif = Image.Exif()
     exif[0x0112] = 6  # stored rotated; displayed (and reconstructed) upright
-    Image.fromarray(np.ascontiguousarray(np.rot90(rgb["005.png"], 1))).save(images / "005.jpg", quality=95,
-                                                                            exif=exif.tobytes())
+    Image.fromarray(np.ascontiguousarray(np.rot90(rgb["005.png"], 1))).save(
+        images / "005.jpg", quality=95, exif=exif.tobytes()
+    )
     (images / "005.png").unlink()
     big = cv2.resize(rgb["006.png"], (1280, 960), interpolation=cv2.INTER_CUBIC)  # another size, same camera
     Image.fromarray(big).save(images / "006.png")
@@ -77,10 +80,24 @@ def messy_folder(root: Path):
 
 
 def reconstruct_args(root: Path, gt, out: Path, *extra: str) -> list[str]:
-    return ["reconstruct", str(root / "scene" / "images"), "--prompt", str(root / "scene" / "prompt.png"),
-            "--out", str(out), "--masks", str(root / "masks"), "--quiet",
-            "--intrinsics", kstr(gt["images"][0]["K"]), "--prompt-intrinsics", kstr(gt["prompt"]["K"]),
-            "--set", "mapper.num_neighbors=3", *extra]
+    return [
+        "reconstruct",
+        str(root / "scene" / "images"),
+        "--prompt",
+        str(root / "scene" / "prompt.png"),
+        "--out",
+        str(out),
+        "--masks",
+        str(root / "masks"),
+        "--quiet",
+        "--intrinsics",
+        kstr(gt["images"][0]["K"]),
+        "--prompt-intrinsics",
+        kstr(gt["prompt"]["K"]),
+        "--set",
+        "mapper.num_neighbors=3",
+        *extra,
+    ]
 
 
 def messy_run(root: Path) -> dict:

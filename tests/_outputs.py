@@ -10,6 +10,7 @@
 
 Poses are ``cam_from_world`` ``(R, t)``, OpenCV axes, ``X_cam = R X_world + t``.
 """
+
 from __future__ import annotations
 
 import json
@@ -87,9 +88,18 @@ def render(spec: ViewSpec, points: np.ndarray, colors: np.ndarray, radius: int =
     return img, np.isfinite(depth)
 
 
-def write_output(out_dir: Path, images_dir: Path, views: list[ViewSpec], points: np.ndarray, colors: np.ndarray,
-                 prompt: ViewSpec | None = None, prompt_path: Path | None = None, render_images: bool = True,
-                 masks: dict[str, np.ndarray] | None = None, write_masks: bool = True) -> Path:
+def write_output(
+    out_dir: Path,
+    images_dir: Path,
+    views: list[ViewSpec],
+    points: np.ndarray,
+    colors: np.ndarray,
+    prompt: ViewSpec | None = None,
+    prompt_path: Path | None = None,
+    render_images: bool = True,
+    masks: dict[str, np.ndarray] | None = None,
+    write_masks: bool = True,
+) -> Path:
     """Write ``OUT/`` for the given views (and prompt) and points; returns ``out_dir``.
 
     With ``render_images`` the images (and masks, unless given) are rendered from the points into
@@ -125,8 +135,9 @@ def write_output(out_dir: Path, images_dir: Path, views: list[ViewSpec], points:
                 obs[j].append((i + 1, len(kp)))
                 kp.append(uv)
                 idx.append(j)
-        image = pycolmap.Image(name=spec.name, keypoints=np.array(kp, float).reshape(-1, 2),
-                               camera_id=cam_ids[key], image_id=i + 1)
+        image = pycolmap.Image(
+            name=spec.name, keypoints=np.array(kp, float).reshape(-1, 2), camera_id=cam_ids[key], image_id=i + 1
+        )
         pose = pycolmap.Rigid3d(pycolmap.Rotation3d(Rotation.from_matrix(spec.R).as_quat()), spec.t)
         rec.add_image_with_trivial_frame(image, pose)
         if render_images:
@@ -144,13 +155,24 @@ def write_output(out_dir: Path, images_dir: Path, views: list[ViewSpec], points:
             p = layout.mask_path(name)
             p.parent.mkdir(parents=True, exist_ok=True)
             Image.fromarray(np.where(mk, 255, 0).astype(np.uint8)).save(p)
-    report = {"version": 1, "images_dir": str(images_dir.resolve()),
-              "prompt": ({"name": prompt.name, "path": str(Path(prompt_path).resolve())} if prompt else None),
-              "views": [{"name": v.name, "status": "registered", "reason": "", "num_inliers": 0, "seconds": {}}
-                        for v in views],
-              "totals": {"registered": len(views), "views": len(views), "points": rec.num_points3D(),
-                         "mean_track_length": 0.0, "mean_reprojection_error": 0.0, "seconds": 0.0},
-              "config": {}, "finished": True}
+    report = {
+        "version": 1,
+        "images_dir": str(images_dir.resolve()),
+        "prompt": ({"name": prompt.name, "path": str(Path(prompt_path).resolve())} if prompt else None),
+        "views": [
+            {"name": v.name, "status": "registered", "reason": "", "num_inliers": 0, "seconds": {}} for v in views
+        ],
+        "totals": {
+            "registered": len(views),
+            "views": len(views),
+            "points": rec.num_points3D(),
+            "mean_track_length": 0.0,
+            "mean_reprojection_error": 0.0,
+            "seconds": 0.0,
+        },
+        "config": {},
+        "finished": True,
+    }
     atomic_write_json(layout.report, report)
     return out_dir
 
@@ -207,21 +229,49 @@ def fake_gt_scene(root: Path, n_views: int = 5, size: tuple[int, int] = (160, 12
         spec, img, mk, box = view(f"{i:03d}.png", az, 0.35 + 0.1 * (i % 2), 0.6, K, W, H)
         Image.fromarray(img).save(root / "images" / spec.name)
         Image.fromarray(np.where(mk, 255, 0).astype(np.uint8)).save(root / "gt_masks" / spec.name)
-        entries.append({"name": spec.name, "width": W, "height": H, "K": K.tolist(),
-                        "cam_from_object": _pose_json(spec.R, spec.t), "mask": f"gt_masks/{spec.name}",
-                        "box": box, "visible_fraction": 1.0})
+        entries.append(
+            {
+                "name": spec.name,
+                "width": W,
+                "height": H,
+                "K": K.tolist(),
+                "cam_from_object": _pose_json(spec.R, spec.t),
+                "mask": f"gt_masks/{spec.name}",
+                "box": box,
+                "visible_fraction": 1.0,
+            }
+        )
     Kp = np.array([[110.0, 0, 40.0], [0, 110.0, 40.0], [0, 0, 1]])
     pspec, pimg, pmk, pbox = view("prompt.png", 0.9, 0.5, 0.5, Kp, 80, 80)
     Image.fromarray(pimg).save(root / "prompt.png")
     Image.fromarray(np.where(pmk, 255, 0).astype(np.uint8)).save(root / "gt_masks" / "prompt.png")
-    corners = np.array([[x, y, z] for x in (BOX_MIN[0], BOX_MAX[0]) for y in (BOX_MIN[1], BOX_MAX[1])
-                        for z in (BOX_MIN[2], BOX_MAX[2])])
-    gt = {"images": entries,
-          "prompt": {"name": "prompt.png", "width": 80, "height": 80, "K": Kp.tolist(),
-                     "cam_from_object": _pose_json(pspec.R, pspec.t), "mask": "gt_masks/prompt.png",
-                     "box": pbox, "visible_fraction": 1.0},
-          "object": {"bbox_min": BOX_MIN.tolist(), "bbox_max": BOX_MAX.tolist(), "corners": corners.tolist(),
-                     "diameter": float(np.linalg.norm(BOX_MAX - BOX_MIN))}}
+    corners = np.array(
+        [
+            [x, y, z]
+            for x in (BOX_MIN[0], BOX_MAX[0])
+            for y in (BOX_MIN[1], BOX_MAX[1])
+            for z in (BOX_MIN[2], BOX_MAX[2])
+        ]
+    )
+    gt = {
+        "images": entries,
+        "prompt": {
+            "name": "prompt.png",
+            "width": 80,
+            "height": 80,
+            "K": Kp.tolist(),
+            "cam_from_object": _pose_json(pspec.R, pspec.t),
+            "mask": "gt_masks/prompt.png",
+            "box": pbox,
+            "visible_fraction": 1.0,
+        },
+        "object": {
+            "bbox_min": BOX_MIN.tolist(),
+            "bbox_max": BOX_MAX.tolist(),
+            "corners": corners.tolist(),
+            "diameter": float(np.linalg.norm(BOX_MAX - BOX_MIN)),
+        },
+    }
     (root / "gt.json").write_text(json.dumps(gt, indent=1))
     return root
 
@@ -236,8 +286,15 @@ def gt_pose(entry: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(p["R"], float), np.asarray(p["t"], float)
 
 
-def output_from_gt(scene: Path, out_dir: Path, model_scale: float = 0.5, camera_model: str = "SIMPLE_RADIAL",
-                   n_points: int = 3000, seed: int = 0, max_views: int | None = None) -> Path:
+def output_from_gt(
+    scene: Path,
+    out_dir: Path,
+    model_scale: float = 0.5,
+    camera_model: str = "SIMPLE_RADIAL",
+    n_points: int = 3000,
+    seed: int = 0,
+    max_views: int | None = None,
+) -> Path:
     """The perfect ``OUT/`` of a gt.json scene (see module docstring); images stay in ``scene/images``.
 
     World = the prompt camera's frame times ``model_scale``: for a view with ``cam_from_object``
@@ -251,8 +308,9 @@ def output_from_gt(scene: Path, out_dir: Path, model_scale: float = 0.5, camera_
     def spec(e, model):
         Ri, ti = gt_pose(e)
         R = Ri @ Rp.T
-        return ViewSpec(e["name"], np.asarray(e["K"], float), int(e["width"]), int(e["height"]), R,
-                        s * (ti - R @ tp), model=model)
+        return ViewSpec(
+            e["name"], np.asarray(e["K"], float), int(e["width"]), int(e["height"]), R, s * (ti - R @ tp), model=model
+        )
 
     entries = gt["images"][:max_views] if max_views else gt["images"]
     views = [spec(e, camera_model) for e in entries]
@@ -265,8 +323,17 @@ def output_from_gt(scene: Path, out_dir: Path, model_scale: float = 0.5, camera_
     for e in list(entries) + [gt["prompt"]]:
         if e.get("mask") and (scene / e["mask"]).is_file():
             masks[e["name"]] = np.asarray(Image.open(scene / e["mask"]).convert("L")) > 127
-    return write_output(out_dir, scene / "images", views, P_world, colors, prompt=prompt,
-                        prompt_path=scene / "prompt.png", render_images=False, masks=masks)
+    return write_output(
+        out_dir,
+        scene / "images",
+        views,
+        P_world,
+        colors,
+        prompt=prompt,
+        prompt_path=scene / "prompt.png",
+        render_images=False,
+        masks=masks,
+    )
 
 
 def copy_scene(scene: Path, dst: Path) -> Path:

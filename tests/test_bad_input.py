@@ -1,5 +1,6 @@
 """Bad input to `popesfm reconstruct` gives one clear line and a documented exit code, never a traceback,
 and nothing already in the folder is lost. (Cases that fail before any model is loaded: fast.)"""
+
 from __future__ import annotations
 
 import json
@@ -37,8 +38,7 @@ def case(tmp_path):
 
 
 def _run(args, cwd):
-    p = subprocess.run([sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True,
-                       timeout=120)
+    p = subprocess.run([sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True, timeout=120)
     return p.returncode, p.stdout, p.stderr
 
 
@@ -150,13 +150,22 @@ CASES = [  # (case, phrase of the one-line error, exit code, phrase of an expect
     ("unknown config key", "unknown config key", 2, None),
     # values no stage can use: a one-line reason before any work (they used to end in a traceback or a
     # misleading failure deep inside the run)
-    ("bad config value mapper.cell_size=-1", "bad value for 'mapper.cell_size': cell_size must be a number at least 0",
-     2, None),
+    (
+        "bad config value mapper.cell_size=-1",
+        "bad value for 'mapper.cell_size': cell_size must be a number at least 0",
+        2,
+        None,
+    ),
     ("bad config value mapper.crop_enlarge=0", "crop_enlarge must be a number at least 1", 2, None),
     ("bad config value mapper.crop_size=0", "crop_size must be a number at least 32", 2, None),
     ("bad config value mapper.camera_model=FOO", "unknown camera_model 'FOO'", 2, None),
     ("bad config value bundle.huber_px=-1", "huber_px must be a positive number", 2, None),
-    ("bad config value mapper.final_max_reproj_error=-1", "final_max_reproj_error must be a number at least 0", 2, None),
+    (
+        "bad config value mapper.final_max_reproj_error=-1",
+        "final_max_reproj_error must be a number at least 0",
+        2,
+        None,
+    ),
     ("bad config value twoview.confidence=2", "confidence must be a number between 0 and 1", 2, None),
     ("single view", "need at least 2 views", 2, None),
     ("duplicate images only", "duplicate of 000.png", 2, None),
@@ -393,10 +402,26 @@ def test_pure_rotation_no_parallax_is_one_clear_line(tmp_path, n):
     from _messy import kstr
 
     K, Kp = _rotation_only_scene(tmp_path, n)
-    rc, out, err = _run(["reconstruct", str(tmp_path / "images"), "--prompt", str(tmp_path / "prompt.png"),
-                         "--out", str(tmp_path / "out"), "--masks", str(tmp_path / "masks"), "--quiet",
-                         "--intrinsics", kstr(K), "--prompt-intrinsics", kstr(Kp),
-                         "--set", "mapper.num_neighbors=2"], tmp_path)
+    rc, out, err = _run(
+        [
+            "reconstruct",
+            str(tmp_path / "images"),
+            "--prompt",
+            str(tmp_path / "prompt.png"),
+            "--out",
+            str(tmp_path / "out"),
+            "--masks",
+            str(tmp_path / "masks"),
+            "--quiet",
+            "--intrinsics",
+            kstr(K),
+            "--prompt-intrinsics",
+            kstr(Kp),
+            "--set",
+            "mapper.num_neighbors=2",
+        ],
+        tmp_path,
+    )
     assert "Traceback" not in err + out
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert rc == 1 and len(lines) == 1 and lines[0].startswith("popesfm: error:"), (rc, err)
@@ -458,8 +483,15 @@ def test_randomly_corrupted_view_through_the_whole_pipeline(tmp_path_factory, da
     cfg = ReconstructConfig()
     cfg.mapper.num_neighbors = 2
     try:
-        res = reconstruct(images, root / "prompt.png", work / "out", cfg, masks=root / "masks",
-                          intrinsics=kstr(gt["images"][0]["K"]), prompt_intrinsics=kstr(gt["prompt"]["K"]))
+        res = reconstruct(
+            images,
+            root / "prompt.png",
+            work / "out",
+            cfg,
+            masks=root / "masks",
+            intrinsics=kstr(gt["images"][0]["K"]),
+            prompt_intrinsics=kstr(gt["prompt"]["K"]),
+        )
         report = res.report
     except ReconstructError as exc:
         assert "\n" not in str(exc)

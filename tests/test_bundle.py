@@ -1,4 +1,5 @@
 """GTSAM bundle adjustment (popesfm.geometry.bundle) and observation access (popesfm.geometry.observations)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -81,8 +82,10 @@ def test_global_ba_reaches_noise_level_recovers_poses_and_keeps_the_gauge():
     # poses agree with ground truth up to the noise floor
     for i in rec.reg_image_ids():
         assert _rot_err_deg(rec.image(i).cam_from_world(), prob.gt.image(i).cam_from_world()) < 0.3
-    init_err = [_rot_err_deg(r, prob.gt.image(i).cam_from_world())
-                for i, r in ((i, pycolmap.Rigid3d(before[i])) for i in before)]
+    init_err = [
+        _rot_err_deg(r, prob.gt.image(i).cam_from_world())
+        for i, r in ((i, pycolmap.Rigid3d(before[i])) for i in before)
+    ]
     assert np.mean(init_err) > 0.5  # the start was genuinely off
     # centres agree with GT up to the scale left free by the gauge (image 1 is at the origin in both)
     c = np.array([rec.image(i).projection_center() for i in sorted(rec.reg_image_ids())])
@@ -114,7 +117,8 @@ def test_local_ba_touches_only_the_given_images_and_their_points():
         pose = rec.image(i).cam_from_world()
         d = pycolmap.Rotation3d(np.radians(1.0) * rng.normal(size=3) / np.sqrt(3))
         rec.frame(rec.image(i).frame_id).rig_from_world = pycolmap.Rigid3d(
-            d * pose.rotation, pose.translation + 0.1 * rng.normal(size=3))
+            d * pose.rotation, pose.translation + 0.1 * rng.normal(size=3)
+        )
     before = _poses(rec)
     pts_before = {p: rec.points3D[p].xyz.copy() for p in rec.points3D.keys()}
     seen = {p.point3D_id for i in (5, 6) for p in rec.image(i).get_observation_points2D()}
@@ -140,7 +144,7 @@ def test_local_ba_with_a_point_subset_holds_the_other_points():
     prob = make_synthetic_problem(num_images=6, num_points=300, outlier_fraction=0.0, seed=6)
     rec = prob.rec
     seen = sorted({p.point3D_id for p in rec.image(3).get_observation_points2D()})
-    var, const = seen[: len(seen) // 2], seen[len(seen) // 2:]
+    var, const = seen[: len(seen) // 2], seen[len(seen) // 2 :]
     frozen = {p: rec.points3D[p].xyz.copy() for p in const}
     rep = bundle_adjust(rec, image_ids=[3], point_ids=var)
     assert rep.num_points == len(var) and rep.num_constant_points == len(const)
@@ -174,8 +178,10 @@ def test_observation_errors_match_pycolmap_projection():
     obs = gather_observations(rec)
     assert len(obs) == rec.compute_num_observations()
     err, depth = observation_errors(rec, obs)
-    ref = [np.linalg.norm(rec.image(i).project_point(rec.points3D[p].xyz) - xy)
-           for p, i, xy in zip(obs.point3D_ids.tolist(), obs.image_ids.tolist(), obs.xy)]
+    ref = [
+        np.linalg.norm(rec.image(i).project_point(rec.points3D[p].xyz) - xy)
+        for p, i, xy in zip(obs.point3D_ids.tolist(), obs.image_ids.tolist(), obs.xy)
+    ]
     np.testing.assert_allclose(err, ref, rtol=1e-9, atol=1e-9)
     assert np.all(depth > 0)
     # a subset of points in a subset of images

@@ -1,6 +1,7 @@
 """`popesfm demo`'s rerun rules: resume an interrupted reconstruction made with the same options, start it
 again when the options changed, reuse a finished one.  The reconstruction itself is replaced by a recorder
 (the real one is covered by tests/test_reconstruct.py and the README's demo command)."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """Global descriptors: unit-norm output, invariances, ranking a target above distractors, masks, weights."""
+
 from __future__ import annotations
 
 import socket
@@ -35,13 +36,13 @@ def _paint(img, kind, cx, cy, sx, sy, angle, rng):
     c, s = np.cos(angle), np.sin(angle)
     u, v = ((xx - cx) * c + (yy - cy) * s) / sx, (-(xx - cx) * s + (yy - cy) * c) / sy
     if kind == "target":  # orange ellipse with dark diagonal stripes
-        mask = u ** 2 + v ** 2 <= 1
+        mask = u**2 + v**2 <= 1
         tex = np.where((np.sin(6 * u + 3 * v) > 0)[..., None], [235, 140, 30], [120, 40, 15])
     elif kind == "blue":  # blue-white checkered square
         mask = (np.abs(u) <= 1) & (np.abs(v) <= 1)
         tex = np.where(((np.floor(3 * u) + np.floor(3 * v)) % 2 == 0)[..., None], [40, 60, 200], [230, 230, 240])
     elif kind == "green":  # smooth green ellipse
-        mask = u ** 2 + v ** 2 <= 1
+        mask = u**2 + v**2 <= 1
         tex = np.array([60, 170, 70]) + 0 * u[..., None]
     else:  # purple triangle-ish with dots
         mask = (v >= -1) & (v <= 1) & (np.abs(u) <= (1 - v) / 2)
@@ -55,8 +56,12 @@ def scene(seed=0, h=240, w=320):
     rng = np.random.default_rng(seed)
     img = _background(rng, h, w, (100, 100, 95))
     masks = {}
-    for kind, cx, cy, sx, sy, a in (("target", 90, 80, 40, 28, 0.3), ("blue", 230, 70, 30, 30, 0.1),
-                                    ("green", 100, 180, 45, 30, -0.2), ("purple", 240, 175, 35, 40, 0.0)):
+    for kind, cx, cy, sx, sy, a in (
+        ("target", 90, 80, 40, 28, 0.3),
+        ("blue", 230, 70, 30, 30, 0.1),
+        ("green", 100, 180, 45, 30, -0.2),
+        ("purple", 240, 175, 35, 40, 0.0),
+    ):
         masks[kind] = _paint(img, kind, cx, cy, sx, sy, a, rng)
     return np.clip(img, 0, 255).astype(np.uint8), masks
 
@@ -72,8 +77,9 @@ def prompt_crop(seed=1):
 @pytest.fixture(scope="module")
 def seg():
     W.set_explicit(None)
-    return S.build_segmenter("mobilesam", ModelConfig(device="cpu"),
-                             params=S.SegmenterParams(points_per_side=6, input_long_side=512))
+    return S.build_segmenter(
+        "mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6, input_long_side=512)
+    )
 
 
 def _rank_target(desc):

@@ -1,4 +1,5 @@
 """The open-world detector (popesfm.detect) on synthetic scenes with distractors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -66,9 +67,12 @@ def test_clusters_and_peaks():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 4 open: the detector retrieves 2 of these 3 synthetic views "
-                   "(box IoU 0.98, 0.82, 0.21 on 2026-12-12 and 2026-12-17: in view 2 SAM proposes the box's "
-                   "faces separately and the best-verified face wins); target >= 90 %")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 4 open: the detector retrieves 2 of these 3 synthetic views "
+    "(box IoU 0.98, 0.82, 0.21 on 2026-12-12 and 2026-12-17: in view 2 SAM proposes the box's "
+    "faces separately and the best-verified face wins); target >= 90 %",
+)
 def test_detector_finds_target_among_distractors(scene, models):
     """Full method: the chosen box overlaps the GT box (IoU > 0.5) in >= 90 % of the views."""
     views = [0, 1, 2]
@@ -97,7 +101,7 @@ def test_detector_finds_target_among_distractors(scene, models):
 def test_ablation_modes(scene, models):
     for mode in ("global-only", "whole-image"):
         results, _ = _detect(models, scene, [1], mode=mode)
-        (e, det), = results
+        ((e, det),) = results
         assert det.ok, det.reason
         assert det.box is not None
         assert det.matches is not None and len(det.matches) > 0
@@ -123,9 +127,12 @@ def test_bad_mode():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 4 open: 9 of 12 views retrieved on 2026-12-17 (view 2: a face of "
-                   "the box wins; views 8, 9 see the object from the side the prompt does not show and the GT "
-                   "proposal ranks 6th by colour, outside the re-ranked candidates; measured with top-5); target >= 90 %")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 4 open: 9 of 12 views retrieved on 2026-12-17 (view 2: a face of "
+    "the box wins; views 8, 9 see the object from the side the prompt does not show and the GT "
+    "proposal ranks 6th by colour, outside the re-ranked candidates; measured with top-5); target >= 90 %",
+)
 def test_detector_all_views(scene, models):
     results, _ = _detect(models, scene, range(SCENE_VIEWS))
     ious = [_box_iou(det.box, e["box"]) if det.ok else 0.0 for e, det in results]
@@ -135,7 +142,7 @@ def test_detector_all_views(scene, models):
 # ---------------------------------------------------------------------------------- the subject prior
 def _disc(shape, centre, radius):
     yy, xx = np.mgrid[: shape[0], : shape[1]]
-    return (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius ** 2
+    return (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius**2
 
 
 def test_subject_score_prefers_the_whole_central_object():
@@ -147,8 +154,10 @@ def test_subject_score_prefers_the_whole_central_object():
     ground = np.zeros(shape, bool)
     ground[150:, :] = True  # larger than the object, but off-centre
     distractor = _disc(shape, (40, 40), 35)
-    scores = {k: subject_score(m) for k, m in
-              {"whole": whole, "face": face, "ground": ground, "distractor": distractor}.items()}
+    scores = {
+        k: subject_score(m)
+        for k, m in {"whole": whole, "face": face, "ground": ground, "distractor": distractor}.items()
+    }
     assert max(scores, key=scores.get) == "whole", scores
     assert subject_score(np.zeros(shape, bool)) == 0.0
 
@@ -221,8 +230,11 @@ def test_subject_selection_picks_among_the_retrievals_top_k_without_matching():
     masks = [face, ground, whole, big_unlike]
     props = [Proposal(mask=m, box=mask_box(m), score=0.9) for m in masks]
     matcher = _CountingMatcher()
-    models = SimpleNamespace(segmenter=_StubSegmenter(props),
-                             descriptor=_StubDescriptor(list(zip(masks, [0.9, 0.85, 0.8, 0.1]))), matcher=matcher)
+    models = SimpleNamespace(
+        segmenter=_StubSegmenter(props),
+        descriptor=_StubDescriptor(list(zip(masks, [0.9, 0.85, 0.8, 0.1]))),
+        matcher=matcher,
+    )
     rng = np.random.default_rng(0)
     prompt = rng.integers(0, 255, (100, 100, 3), dtype=np.uint8)
     target = rng.integers(0, 255, shape + (3,), dtype=np.uint8)
@@ -239,7 +251,8 @@ def test_subject_selection_picks_among_the_retrievals_top_k_without_matching():
     # the paper's re-rank matches each of the top 3
     matcher.calls = 0
     Detector(models, DetectConfig(select="rerank", proposals="grid", refine_mask=False)).detect(
-        prompt, None, target, prompt=pc)
+        prompt, None, target, prompt=pc
+    )
     assert matcher.calls == 3
 
 
@@ -317,8 +330,11 @@ def test_an_object_of_parts_is_chosen_whole_when_it_resembles_the_prompt():
     # prompt at least as much as the pick (0.85), not as the top 1 (0.9)
     for union_sim, expect_whole in ((0.87, True), (0.5, False)):
         seg = _StubSegmenter(props, union=whole)
-        models = SimpleNamespace(segmenter=seg, matcher=_CountingMatcher(), descriptor=_StubDescriptor(
-            list(zip(masks, [0.85, 0.9, 0.7])) + [(whole, union_sim)]))
+        models = SimpleNamespace(
+            segmenter=seg,
+            matcher=_CountingMatcher(),
+            descriptor=_StubDescriptor(list(zip(masks, [0.85, 0.9, 0.7])) + [(whole, union_sim)]),
+        )
         det = Detector(models, DetectConfig(select="subject", proposals="grid"))
         pc = det.prepare_prompt(prompt, None, np.ones((100, 100), bool))
         res = det.detect(prompt, None, target, prompt=pc, matches=False)
@@ -333,7 +349,8 @@ def test_an_object_of_parts_is_chosen_whole_when_it_resembles_the_prompt():
     seg = _StubSegmenter(props, union=whole)
     models.segmenter = seg
     Detector(models, DetectConfig(select="subject", proposals="grid", subject_union=False)).detect(
-        prompt, None, target, prompt=pc, matches=False)
+        prompt, None, target, prompt=pc, matches=False
+    )
     assert seg.boxes == []
 
 
@@ -341,9 +358,14 @@ def test_a_pose_from_a_proposal_that_was_not_matched_is_a_one_line_error():
     from popesfm.detect import Detection
     from popesfm.pose import pose_from_detection
 
-    det = Detection("ok", proposals=[{"box": [0, 0, 10, 10], "global": 0.9, "criterion": None},
-                                     {"box": [5, 5, 20, 20], "global": 0.8, "criterion": None, "subject": 1.0}],
-                    chosen=1)
+    det = Detection(
+        "ok",
+        proposals=[
+            {"box": [0, 0, 10, 10], "global": 0.9, "criterion": None},
+            {"box": [5, 5, 20, 20], "global": 0.8, "criterion": None, "subject": 1.0},
+        ],
+        chosen=1,
+    )
     with pytest.raises(ValueError, match="proposal 0 was not matched to the prompt"):
         pose_from_detection(det, np.eye(3), np.eye(3), candidate=0)
 

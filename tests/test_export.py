@@ -1,4 +1,5 @@
 """Exports (popesfm/export): round trips, axis conventions, ground-truth comparisons, bad cases."""
+
 from __future__ import annotations
 
 import json
@@ -7,16 +8,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _outputs import BOX_MAX, BOX_MIN, ViewSpec, fake_gt_scene, gt_pose, look_at, output_from_gt, write_output
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from _outputs import (BOX_MAX, BOX_MIN, ViewSpec, fake_gt_scene, gt_pose, look_at, output_from_gt,
-                      write_output)
 from popesfm.export import ExportError, MissingImagesError, export_output, load_source, make_frame
 from popesfm.export.common import undistort_maps
 from popesfm.export.frames import canonical_axes, diameter, inlier_mask
-from popesfm.export.nerf import (NERFSTUDIO_APPLIED_TRANSFORM, c2w_opengl, cam_from_world_opencv,
-                                 ngp_world_transform)
+from popesfm.export.nerf import NERFSTUDIO_APPLIED_TRANSFORM, c2w_opengl, cam_from_world_opencv, ngp_world_transform
 from popesfm.io import read_ply
 
 MODEL_SCALE = 0.5
@@ -232,8 +231,22 @@ def test_instant_ngp_keep_coords_round_trip(out, tmp_path):
     export_output(out, "instant-ngp", tmp_path / "n", keep_coords=True)
     tj = json.loads((tmp_path / "n" / "transforms.json").read_text())
     poses = model_poses(out)
-    for key in ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "k1", "k2", "p1", "p2", "cx", "cy", "w",
-                "h", "aabb_scale", "frames"):
+    for key in (
+        "camera_angle_x",
+        "camera_angle_y",
+        "fl_x",
+        "fl_y",
+        "k1",
+        "k2",
+        "p1",
+        "p2",
+        "cx",
+        "cy",
+        "w",
+        "h",
+        "aabb_scale",
+        "frames",
+    ):
         assert key in tj
     assert tj["camera_angle_x"] == pytest.approx(2 * np.arctan(160 / 300)) and tj["aabb_scale"] == 32
     assert len(tj["frames"]) == 5
@@ -364,8 +377,9 @@ def test_missing_open3d_gives_one_line_error(out, tmp_path, monkeypatch):
 def _gt_relative(gt: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """GT object(= prompt frame)-to-camera poses in metric units: T_i @ inv(T_prompt)."""
     Tp = se3(*gt_pose(gt["prompt"]))
-    return {e["name"]: tuple((lambda T: (T[:3, :3], T[:3, 3]))(se3(*gt_pose(e)) @ np.linalg.inv(Tp)))
-            for e in gt["images"]}
+    return {
+        e["name"]: tuple((lambda T: (T[:3, :3], T[:3, 3]))(se3(*gt_pose(e)) @ np.linalg.inv(Tp))) for e in gt["images"]
+    }
 
 
 def _check_bop(root: Path, gt: dict, object_size: float, tol_scale: float):
@@ -458,7 +472,7 @@ def test_onepose_matches_ground_truth(scene, out, tmp_path):
     # the exported (axis-aligned, prompt frame) box is the box of the GT corners in the prompt frame, up to
     # the few extreme points the outlier removal trims (3 % of the size)
     Tp = se3(*gt_pose(gt["prompt"]))
-    C = (metric * (np.asarray(gt["object"]["corners"]) @ Tp[:3, :3].T + Tp[:3, 3]))
+    C = metric * (np.asarray(gt["object"]["corners"]) @ Tp[:3, :3].T + Tp[:3, 3])
     assert np.allclose(corners.min(0), C.min(0), atol=0.03 * 0.3)
     assert np.allclose(corners.max(0), C.max(0), atol=0.03 * 0.3)
     assert np.allclose(corners[6] - corners[0], corners.max(0) - corners.min(0))  # OnePose corner order
@@ -568,8 +582,9 @@ def test_missing_images_and_empty_model(scene, tmp_path):
     empty = tmp_path / "EMPTY"
     (empty / "sparse" / "0").mkdir(parents=True)
     pycolmap.Reconstruction().write(str(empty / "sparse" / "0"))
-    (empty / "report.json").write_text(json.dumps({"version": 1, "images_dir": str(s2 / "images"),
-                                                   "prompt": None, "views": []}))
+    (empty / "report.json").write_text(
+        json.dumps({"version": 1, "images_dir": str(s2 / "images"), "prompt": None, "views": []})
+    )
     with pytest.raises(ExportError, match="empty"):
         export_output(empty, "colmap-bin", tmp_path / "c")
     # the prompt alone is registered: nothing for nerfstudio, fine for COLMAP
@@ -598,9 +613,22 @@ def test_cli_export(out, tmp_path):
 
     from popesfm.cli import main
 
-    r = CliRunner().invoke(main, ["export", str(out), "--format", "nerfstudio,colmap-text", "--to",
-                                  str(tmp_path / "e"), "--frame", "canonical", "--object-size", "0.3",
-                                  "--link-images"])
+    r = CliRunner().invoke(
+        main,
+        [
+            "export",
+            str(out),
+            "--format",
+            "nerfstudio,colmap-text",
+            "--to",
+            str(tmp_path / "e"),
+            "--frame",
+            "canonical",
+            "--object-size",
+            "0.3",
+            "--link-images",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert (tmp_path / "e" / "nerfstudio" / "transforms.json").is_file()
     assert (tmp_path / "e" / "colmap-text" / "sparse" / "0" / "images.txt").is_file()

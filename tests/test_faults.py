@@ -1,6 +1,7 @@
 """Faults in the middle of a run: CUDA out of memory (retry smaller, then on the CPU, with a warning), a full
 disk while writing (the previous checkpoint survives, the error says so), and ``kill -9`` then ``--resume``
 (the output folder stays valid; at most the view in progress is lost)."""
+
 from __future__ import annotations
 
 import json
@@ -16,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from _messy import kstr, run_cli
 
 
@@ -29,8 +29,7 @@ def _textured(h, w, seed):
     import cv2
 
     rng = np.random.default_rng(seed)
-    img = cv2.resize(rng.integers(0, 255, (h // 8, w // 8, 3), dtype=np.uint8), (w, h),
-                     interpolation=cv2.INTER_CUBIC)
+    img = cv2.resize(rng.integers(0, 255, (h // 8, w // 8, 3), dtype=np.uint8), (w, h), interpolation=cv2.INTER_CUBIC)
     return img
 
 
@@ -99,8 +98,9 @@ def test_segmenter_out_of_memory_half_precision_then_cpu(monkeypatch, caplog):
 
     seg = S.SamSegmenter(model="gpu-model", name="mobilesam", device="cuda", half=False)
     loaded = []
-    monkeypatch.setattr(S, "_load_model", lambda name, device, allow: (loaded.append((name, device)) or
-                                                                         "cpu-model", None))
+    monkeypatch.setattr(
+        S, "_load_model", lambda name, device, allow: (loaded.append((name, device)) or "cpu-model", None)
+    )
     seen = []
 
     def encode(image):
@@ -152,8 +152,11 @@ def _userns_tmpfs_works() -> str | None:
     """None when `unshare -rm` + a tmpfs mount work here (root, or unprivileged user namespaces), else why not."""
     if not shutil.which("unshare"):
         return "no `unshare` (util-linux) on this machine"
-    p = subprocess.run(["unshare", "-rm", "sh", "-c", "d=$(mktemp -d) && mount -t tmpfs -o size=64k tmpfs $d"],
-                       capture_output=True, text=True)
+    p = subprocess.run(
+        ["unshare", "-rm", "sh", "-c", "d=$(mktemp -d) && mount -t tmpfs -o size=64k tmpfs $d"],
+        capture_output=True,
+        text=True,
+    )
     if p.returncode != 0:
         return f"cannot mount a private tmpfs here (unshare -rm: {p.stderr.strip() or p.returncode})"
     return None
@@ -175,10 +178,17 @@ def test_disk_full_keeps_the_previous_checkpoint(messy_run, tmp_path):
     (out / "cache" / "database.db").unlink()
     snap = tmp_path / "snapshot"
     cmd = [sys.executable, "-m", "popesfm", *reconstruct_args(messy_run["root"], messy_run["gt"], out, "--resume")]
-    script = ('mount -t tmpfs -o size=512k tmpfs "$1" || exit 99; shift; "$@"; rc=$?; '
-              f'cp -a {out / "sparse"} {snap}; exit $rc')
-    p = subprocess.run(["unshare", "-rm", "sh", "-c", script, "sh", str(out / "sparse"), *cmd],
-                       capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    script = (
+        'mount -t tmpfs -o size=512k tmpfs "$1" || exit 99; shift; "$@"; rc=$?; '
+        f"cp -a {out / 'sparse'} {snap}; exit $rc"
+    )
+    p = subprocess.run(
+        ["unshare", "-rm", "sh", "-c", script, "sh", str(out / "sparse"), *cmd],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=tmp_path,
+    )
     assert p.returncode == 1, (p.returncode, p.stderr[-3000:])
     assert "Traceback" not in p.stderr
     lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not ln.startswith("popesfm: warning:")]
@@ -234,11 +244,24 @@ def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
     scene = tmp_path / "scene"
     generate_scene(scene, SceneConfig(views=8, seed=1, width=320, height=240, elevation_deg=(25, 40)))
     gt = load_gt(scene)
-    args = lambda out, *extra: ["reconstruct", str(scene / "images"), "--prompt", str(scene / "prompt.png"),  # noqa
-                                "--out", str(out), "--masks", str(scene / "gt_masks"), "--quiet",
-                                "--intrinsics", kstr(gt["images"][0]["K"]),
-                                "--prompt-intrinsics", kstr(gt["prompt"]["K"]),
-                                "--set", "mapper.num_neighbors=3", *extra]
+    args = lambda out, *extra: [
+        "reconstruct",
+        str(scene / "images"),
+        "--prompt",
+        str(scene / "prompt.png"),  # noqa
+        "--out",
+        str(out),
+        "--masks",
+        str(scene / "gt_masks"),
+        "--quiet",
+        "--intrinsics",
+        kstr(gt["images"][0]["K"]),
+        "--prompt-intrinsics",
+        kstr(gt["prompt"]["K"]),
+        "--set",
+        "mapper.num_neighbors=3",
+        *extra,
+    ]
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     ref = tmp_path / "ref"
     rc, _, err = run_cli(args(ref), tmp_path, env=env)
@@ -246,8 +269,13 @@ def test_kill_9_then_resume_matches_an_uninterrupted_run(tmp_path):
     rec_ref, rep_ref = load_output(ref)
 
     out = tmp_path / "out"
-    popen = lambda *extra: subprocess.Popen([sys.executable, "-m", "popesfm", *args(out, *extra)], cwd=tmp_path,  # noqa
-                                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    popen = lambda *extra: subprocess.Popen(
+        [sys.executable, "-m", "popesfm", *args(out, *extra)],
+        cwd=tmp_path,  # noqa
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     matches = out / "cache" / "matches"
     # 1. SIGTERM in the middle of matching: handled as Ctrl-C
     p = popen()
@@ -289,8 +317,11 @@ def test_viewer_listens_on_localhost_only_by_default():
 
     with LiveViewer(port=0, verbose=False) as live:
         port = live.port
-        mine = [c for c in psutil.Process().net_connections(kind="inet")
-                if c.status == psutil.CONN_LISTEN and c.laddr.port == port]
+        mine = [
+            c
+            for c in psutil.Process().net_connections(kind="inet")
+            if c.status == psutil.CONN_LISTEN and c.laddr.port == port
+        ]
     assert mine and all(c.laddr.ip == "127.0.0.1" for c in mine), mine
 
 
@@ -340,10 +371,26 @@ def test_sigterm_mid_run_is_an_interrupt(tmp_path):
         Image.fromarray(np.full((240, 320), 255, np.uint8)).save(masks / f"{i:03d}.png")
     Image.fromarray(_textured(120, 120, 9)).save(tmp_path / "prompt.png")
     out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-m", "popesfm", "reconstruct", str(images), "--prompt",
-                          str(tmp_path / "prompt.png"), "--out", str(out), "--masks", str(masks), "--quiet"],
-                         cwd=tmp_path, env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "popesfm",
+            "reconstruct",
+            str(images),
+            "--prompt",
+            str(tmp_path / "prompt.png"),
+            "--out",
+            str(out),
+            "--masks",
+            str(masks),
+            "--quiet",
+        ],
+        cwd=tmp_path,
+        env=dict(os.environ, OMP_WAIT_POLICY="PASSIVE"),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     assert _kill_when(p, lambda: (out / "report.json").is_file(), timeout=120, sig=signal.SIGTERM)
     err = p.stderr.read().decode()
     assert p.returncode == 130, (p.returncode, err[-2000:])

@@ -1,4 +1,5 @@
 """The default install: headless OpenCV only, weight carriers present, nothing heavy imported by `import popesfm`."""
+
 import importlib.metadata as md
 import subprocess
 import sys
@@ -13,7 +14,6 @@ def test_opencv_is_the_headless_build():
     assert "opencv-python-headless" in names
     # the weight carriers declare GUI OpenCV: installed with --no-deps, it must not have come in
     assert not names & {"opencv-python", "opencv-contrib-python"}, names & {"opencv-python", "opencv-contrib-python"}
-    import cv2
 
     assert "headless" in md.distribution("opencv-python-headless").metadata["Name"]
 

@@ -1,5 +1,6 @@
 """Image loading: every common layout becomes RGB uint8, EXIF orientation is honoured, and any corrupt
 bytes give an ImageError (one line naming the file), never another exception."""
+
 from __future__ import annotations
 
 import io as _io
@@ -16,13 +17,25 @@ RNG = np.random.default_rng(0)
 RGB = RNG.integers(0, 255, (30, 40, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("mode,ext", [("RGB", "png"), ("L", "png"), ("RGBA", "png"), ("P", "png"),
-                                      ("I;16", "png"), ("RGB", "jpg"), ("L", "jpg"), ("LA", "png"),
-                                      ("RGB", "bmp"), ("RGB", "tiff")])
+@pytest.mark.parametrize(
+    "mode,ext",
+    [
+        ("RGB", "png"),
+        ("L", "png"),
+        ("RGBA", "png"),
+        ("P", "png"),
+        ("I;16", "png"),
+        ("RGB", "jpg"),
+        ("L", "jpg"),
+        ("LA", "png"),
+        ("RGB", "bmp"),
+        ("RGB", "tiff"),
+    ],
+)
 def test_layouts_become_rgb_uint8(tmp_path, mode, ext):
     im = Image.fromarray(RGB)
     if mode == "I;16":
-        im = Image.fromarray((RGB[:, :, 0].astype(np.uint16) * 257))
+        im = Image.fromarray(RGB[:, :, 0].astype(np.uint16) * 257)
     elif mode != "RGB":
         im = im.convert(mode)
     p = tmp_path / f"x.{ext}"

@@ -1,4 +1,5 @@
 """Matchers: real weights, offline, correct geometry, masks, pixel convention, any image size."""
+
 from __future__ import annotations
 
 import socket
@@ -9,10 +10,10 @@ import pytest
 
 from popesfm.config import ModelConfig
 from popesfm.models import matchers as M
+from popesfm.models import weights as W
 from popesfm.models.matchers import base as MB
 from popesfm.models.matchers import loftr as ML
 from popesfm.models.matchers import xfeat as MX
-from popesfm.models import weights as W
 from popesfm.models.weights import MissingWeightsError
 from popesfm.types import Matches
 
@@ -40,7 +41,7 @@ def texture(w: int = 320, h: int = 240) -> np.ndarray:
 
     img = cv2.resize(data.astronaut(), (w, h), interpolation=cv2.INTER_AREA)
     cup = cv2.resize(data.coffee(), (w // 3, h // 3), interpolation=cv2.INTER_AREA)
-    img[h - h // 3:, w - w // 3:] = cup
+    img[h - h // 3 :, w - w // 3 :] = cup
     return img
 
 
@@ -133,11 +134,11 @@ def test_odd_size_crops(name, no_network):
     """Crops of odd sizes (internally scaled and padded to the network's multiples) map back to their own pixels."""
     base = texture(640, 480)
     x0, y0 = 101, 57
-    crop0 = base[y0:y0 + 217, x0:x0 + 301]  # 301 x 217
+    crop0 = base[y0 : y0 + 217, x0 : x0 + 301]  # 301 x 217
     H = np.array([[1.25, 0.08, 7.0], [-0.05, 1.3, 11.0], [1e-4, 0.0, 1.0]])
     full1 = warp(base, H, (900, 700))
     cx, cy = 93, 61
-    crop1 = full1[cy:cy + 333, cx:cx + 411]  # 411 x 333
+    crop1 = full1[cy : cy + 333, cx : cx + 411]  # 411 x 333
     # crop0 -> base -> full1 -> crop1 in COLMAP coordinates
     Hc = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]]) @ H @ np.array([[1, 0, x0], [0, 1, y0], [0, 0, 1.0]])
     m = M.build_matcher(name, CPU, max_size=384, min_size=256, max_keypoints=1024)
@@ -199,9 +200,15 @@ def test_default_name_comes_from_config():
     assert M.build_matcher(None, ModelConfig(matcher="sift", device="cpu")).name == "sift"
 
 
-@pytest.mark.parametrize("name,filename", [("lightglue-disk", "disk-depth-save.pth"), ("xfeat", "xfeat.pt"),
-                                           ("lightglue-aliked", "aliked-n16.pth"),
-                                           ("loftr", "loftr_outdoor.ckpt")])
+@pytest.mark.parametrize(
+    "name,filename",
+    [
+        ("lightglue-disk", "disk-depth-save.pth"),
+        ("xfeat", "xfeat.pt"),
+        ("lightglue-aliked", "aliked-n16.pth"),
+        ("loftr", "loftr_outdoor.ckpt"),
+    ],
+)
 def test_missing_weights_is_one_clear_line(name, filename, no_weights, no_network):
     with pytest.raises(MissingWeightsError) as ei:
         M.build_matcher(name, CPU)
@@ -231,8 +238,8 @@ def test_available_backends_with_packages():
 
 # --- LoFTR (paper backend): weights cannot be obtained here, so test the loading path with our own file ---
 def test_loftr_architecture_and_checkpoint_roundtrip(no_weights, no_network, pair):
-    import torch
     import kornia.feature as KF
+    import torch
 
     torch.manual_seed(0)
     ref = KF.LoFTR(pretrained=None, config=ML._loftr_config("outdoor"))
@@ -310,8 +317,9 @@ def test_models_cli_reports_missing_and_explicit(no_weights):
     f, g = no_weights.parent / "my_xfeat.pt", no_weights.parent / "my_lighterglue.pt"
     f.write_bytes(b"x")
     g.write_bytes(b"x")
-    res = CliRunner().invoke(main, ["models", "--json", "--weights", f"xfeat={f}",
-                                    "--weights", f"xfeat/lighterglue={g}"])
+    res = CliRunner().invoke(
+        main, ["models", "--json", "--weights", f"xfeat={f}", "--weights", f"xfeat/lighterglue={g}"]
+    )
     by = {r["name"]: r for r in json.loads(res.output)["backends"] if r["kind"] == "matcher"}
     assert by["loftr"]["available"] and by["loftr"]["source"] == "POPESFM_WEIGHTS_DIR"
     assert by["xfeat"]["available"] and by["xfeat"]["source"] == "explicit path"
@@ -434,8 +442,16 @@ def test_rotation_search_in_match_views(tmp_path, no_network, monkeypatch):
     for name, img in (("a.png", img0), ("b.png", img1), ("c.png", img0)):
         cv2.imwrite(str(tmp_path / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
         h, w = img.shape[:2]
-        views.append(View(name, tmp_path / name, w, h, np.array([[300.0, 0, w / 2], [0, 300.0, h / 2], [0, 0, 1]]),
-                          box=np.array([0.0, 0.0, w, h])))
+        views.append(
+            View(
+                name,
+                tmp_path / name,
+                w,
+                h,
+                np.array([[300.0, 0, w / 2], [0, 300.0, h / 2], [0, 0, 1]]),
+                box=np.array([0.0, 0.0, w, h]),
+            )
+        )
     m = M.build_matcher("xfeat", CPU, **SMALL)
     up = match_views(m, views[0], views[1], 320, 1.0, True, None, rotations=1)
     assert up.rotation == 0.0

@@ -1,4 +1,5 @@
 """Metrics against hand-computed cases (popesfm/eval/metrics.py)."""
+
 from __future__ import annotations
 
 import json
@@ -51,10 +52,12 @@ def test_failures_count_as_90():
     assert er == pytest.approx(10.0) and et == 90.0  # zero-length translation is a translation failure
     er, et = M.relative_pose_errors((np.eye(3), np.array([0.0, 2, 0])), gt)
     assert (er, et) == (pytest.approx(10.0), pytest.approx(90.0))
-    np.testing.assert_array_equal(M.errors_with_failures([1.0, None, float("nan"), float("inf"), 3]),
-                                  [1.0, 90.0, 90.0, 90.0, 3.0])
+    np.testing.assert_array_equal(
+        M.errors_with_failures([1.0, None, float("nan"), float("inf"), 3]), [1.0, 90.0, 90.0, 90.0, 3.0]
+    )
     assert M.pose_error(rot("z", 4), [1, 0, 0], np.eye(3), [1, 0.1, 0]) == pytest.approx(
-        max(4.0, math.degrees(math.atan(0.1))))
+        max(4.0, math.degrees(math.atan(0.1)))
+    )
 
 
 # ------------------------------------------------------------------------------------- statistics
@@ -167,9 +170,18 @@ def test_symmetric_rotation_error():
 
 
 def test_symmetric_relative_pose_error_and_models_info():
-    info = {"symmetries_discrete": [np.concatenate([np.r_[rot("z", 180).ravel()[:3], 0],
-                                                    np.r_[rot("z", 180).ravel()[3:6], 0],
-                                                    np.r_[rot("z", 180).ravel()[6:], 0], [0, 0, 0, 1]]).tolist()]}
+    info = {
+        "symmetries_discrete": [
+            np.concatenate(
+                [
+                    np.r_[rot("z", 180).ravel()[:3], 0],
+                    np.r_[rot("z", 180).ravel()[3:6], 0],
+                    np.r_[rot("z", 180).ravel()[6:], 0],
+                    [0, 0, 0, 1],
+                ]
+            ).tolist()
+        ]
+    }
     syms = M.symmetries_from_models_info(info)
     assert len(syms) == 2 and np.allclose(syms[0], np.eye(4)) and np.allclose(syms[1][:3, :3], rot("z", 180))
     Ta = (rot("y", 10), np.array([0.0, 0, 500]))
@@ -184,8 +196,9 @@ def test_symmetric_relative_pose_error_and_models_info():
     assert er0 > 90
     assert M.symmetric_relative_pose_error(None, Ta, Tb, syms) == (90.0, 90.0)
     # continuous symmetry about z: 4 samples -> 4 transforms, rotation about the axis through the offset
-    cs = M.symmetries_from_models_info({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1, 0, 0]}]},
-                                       continuous_steps=4)
+    cs = M.symmetries_from_models_info(
+        {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [1, 0, 0]}]}, continuous_steps=4
+    )
     assert len(cs) == 4 and np.allclose(cs[2][:3, :3], rot("z", 180))
     assert np.allclose(cs[2] @ [1, 0, 5, 1], [1, 0, 5, 1])  # points on the axis stay
 
@@ -204,4 +217,5 @@ def test_lmo_eggbox_symmetry(shared_data):
     assert M.symmetric_rotation_error(R_pred, R_gt, info["symmetries_discrete"]) == pytest.approx(0.0, abs=1e-4)
     # no symmetry for the ape (obj 1): the plain error
     assert M.symmetries_from_models_info(
-        json.loads((shared_data / "lmo" / "models" / "models_info.json").read_text())["1"]) == [pytest.approx(np.eye(4))]
+        json.loads((shared_data / "lmo" / "models" / "models_info.json").read_text())["1"]
+    ) == [pytest.approx(np.eye(4))]

@@ -1,5 +1,6 @@
 """popesfm writes only into output folders it made, one run at a time, and a damaged output folder gives one
 line naming the file (docs/formats.md, "The output folder"; docs/cli.md, exit codes)."""
+
 from __future__ import annotations
 
 import json
@@ -19,8 +20,9 @@ from popesfm.sfm.outdir import LOCK, MARKER, OWNED, OutputFolderError, claim_out
 
 
 def _cli(args, cwd, timeout=300):
-    p = subprocess.run([sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True,
-                       timeout=timeout)
+    p = subprocess.run(
+        [sys.executable, "-m", "popesfm", *args], cwd=cwd, capture_output=True, text=True, timeout=timeout
+    )
     return p.returncode, p.stdout, p.stderr
 
 
@@ -85,9 +87,16 @@ def test_a_damaged_or_newer_marker_is_refused(tmp_path):
 
 def test_a_second_process_is_refused_and_a_killed_holder_leaves_no_stale_lock(tmp_path):
     out = tmp_path / "out"
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time\nfrom popesfm.sfm.outdir import claim_output\n"
-                               f"c = claim_output({str(out)!r})\nprint('held', flush=True)\ntime.sleep(600)"],
-                              stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time\nfrom popesfm.sfm.outdir import claim_output\n"
+            f"c = claim_output({str(out)!r})\nprint('held', flush=True)\ntime.sleep(600)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "held"
         with pytest.raises(OutputFolderError, match=rf"in use by another popesfm run \(pid {holder.pid} "):
@@ -108,8 +117,17 @@ def finished(tmp_path_factory):
     root = tmp_path_factory.mktemp("safety")
     generate_scene(root / "scene", SceneConfig(views=6, seed=1, width=320, height=240, elevation_deg=(25, 40)))
     os.symlink("loop.png", root / "scene" / "images" / "loop.png")
-    args = ["reconstruct", "scene/images", "--prompt", "scene/prompt.png", "--masks", "scene/gt_masks",
-            "--quiet", "--set", "mapper.num_neighbors=3"]
+    args = [
+        "reconstruct",
+        "scene/images",
+        "--prompt",
+        "scene/prompt.png",
+        "--masks",
+        "scene/gt_masks",
+        "--quiet",
+        "--set",
+        "mapper.num_neighbors=3",
+    ]
     rc, out, err = _cli([*args, "--out", "out"], root)
     assert rc == 0, err
     return root, args
@@ -186,6 +204,7 @@ def test_a_damaged_cache_file_is_computed_again(finished, tmp_path):
 # ------------------------------------------------------------------------------------------ big images
 def _png_header(path: Path, w: int, h: int) -> None:
     """A PNG whose header claims ``w`` x ``h`` pixels (the size check must not decode it)."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
@@ -198,7 +217,7 @@ def test_an_image_above_the_pixel_limit_is_refused_without_decoding(tmp_path):
     from popesfm.io import MAX_IMAGE_PIXELS, ImageError, image_size, load_image
 
     _png_header(tmp_path / "huge.png", 12000, 12000)
-    assert 12000 * 12000 > MAX_IMAGE_PIXELS
+    assert MAX_IMAGE_PIXELS < 12000 * 12000
     for read in (image_size, load_image):
         with pytest.raises(ImageError, match=r"image too large \(12000x12000"):
             read(tmp_path / "huge.png")
@@ -213,8 +232,9 @@ def test_export_refuses_a_non_empty_folder_unless_overwrite(finished, tmp_path):
     rc, _, err = _cli(["export", str(root / "out"), "--format", "colmap-text", "--to", str(to)], tmp_path)
     assert rc == 2 and "is not empty" in _one_error_line(err)
     assert sorted(p.name for p in to.iterdir()) == ["notes.txt"]
-    rc, _, err = _cli(["export", str(root / "out"), "--format", "colmap-text", "--to", str(to), "--overwrite"],
-                      tmp_path)
+    rc, _, err = _cli(
+        ["export", str(root / "out"), "--format", "colmap-text", "--to", str(to), "--overwrite"], tmp_path
+    )
     assert rc == 0, err
     assert (to / "notes.txt").read_text() == "mine" and len(list(to.iterdir())) > 1
 
@@ -238,8 +258,20 @@ def test_no_traceback_for_an_unexpected_error(tmp_path, monkeypatch, capsys):
     from popesfm import cli
 
     monkeypatch.delenv("POPESFM_DEBUG", raising=False)
-    monkeypatch.setattr(sys, "argv", ["popesfm", "reconstruct", str(images), "--prompt", str(tmp_path / "p.png"),
-                                      "--out", str(tmp_path / "out"), "--quiet"])
+    monkeypatch.setattr(
+        sys,
+        "argv",
+        [
+            "popesfm",
+            "reconstruct",
+            str(images),
+            "--prompt",
+            str(tmp_path / "p.png"),
+            "--out",
+            str(tmp_path / "out"),
+            "--quiet",
+        ],
+    )
     with pytest.raises(SystemExit) as exc:
         cli.run()
     err = capsys.readouterr().err
@@ -321,8 +353,7 @@ def test_viewer_opens_only_images_of_the_run(live, tmp_path):
     os.symlink(tmp_path / "secret.png", images / "link.png")
     (tmp_path / "prompt.png").write_bytes(b"x")
     with live._lock:
-        live._report = {"views": [], "prompt": {"path": str(tmp_path / "not-an-image.txt")},
-                        "images_dir": str(images)}
+        live._report = {"views": [], "prompt": {"path": str(tmp_path / "not-an-image.txt")}, "images_dir": str(images)}
         live._prompt_name = "prompt.png"
     assert live._image_path("a.png") == (images / "a.png").resolve()
     for name in ("../secret.png", "link.png", "/etc/passwd", "..", "prompt.png"):

@@ -1,4 +1,5 @@
 """estimate_pose / pose-batch / the CLI: synthetic pairs with exact GT, bad inputs, the batch format, LM-O."""
+
 from __future__ import annotations
 
 import json
@@ -101,12 +102,19 @@ def test_too_few_matches_is_a_status(scene, cfg, models):
 
 def test_pose_batch_round_trip(tmp_path, scene, cfg, models):
     root = Path(scene["prompt"]["path"]).parent
-    pairs = {"pairs": [
-        {"id": "a", "prompt": "prompt.png", "prompt_K": scene["prompt"]["K"].tolist(),
-         "target": "images/" + scene["images"][1]["name"], "target_K": scene["images"][1]["K"].tolist()},
-        {"id": "missing", "prompt": "prompt.png", "target": "images/does_not_exist.png"},
-        {"id": 7, "prompt": str(root / "prompt.png"), "target": str(Path(scene["images"][0]["path"]))},
-    ]}
+    pairs = {
+        "pairs": [
+            {
+                "id": "a",
+                "prompt": "prompt.png",
+                "prompt_K": scene["prompt"]["K"].tolist(),
+                "target": "images/" + scene["images"][1]["name"],
+                "target_K": scene["images"][1]["K"].tolist(),
+            },
+            {"id": "missing", "prompt": "prompt.png", "target": "images/does_not_exist.png"},
+            {"id": 7, "prompt": str(root / "prompt.png"), "target": str(Path(scene["images"][0]["path"]))},
+        ]
+    }
     pf = root / "pairs_test.json"
     pf.write_text(json.dumps(pairs))
     assert [p["id"] for p in read_pairs(pf)] == ["a", "missing", 7]
@@ -157,10 +165,23 @@ def test_cli_pose_writes_json_and_pictures(tmp_path, scene, models):
 
     K = scene["prompt"]["K"]
     Kt = scene["images"][0]["K"]
-    args = ["pose", "--prompt", scene["prompt"]["path"], "--target", scene["images"][0]["path"],
-            "--prompt-K", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}",
-            "--target-K", f"{Kt[0, 0]},{Kt[1, 1]},{Kt[0, 2]},{Kt[1, 2]}",
-            "--json", str(tmp_path / "r.json"), "--save-vis", str(tmp_path / "vis"), "--device", "cpu"]
+    args = [
+        "pose",
+        "--prompt",
+        scene["prompt"]["path"],
+        "--target",
+        scene["images"][0]["path"],
+        "--prompt-K",
+        f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}",
+        "--target-K",
+        f"{Kt[0, 0]},{Kt[1, 1]},{Kt[0, 2]},{Kt[1, 2]}",
+        "--json",
+        str(tmp_path / "r.json"),
+        "--save-vis",
+        str(tmp_path / "vis"),
+        "--device",
+        "cpu",
+    ]
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     js = json.loads((tmp_path / "r.json").read_text())
@@ -175,7 +196,6 @@ def test_lmo_pairs(shared_data, cfg, models):
     """A few real LM-O pairs: the pipeline runs end to end and finds the object."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from pipelines.datasets import box_iou, load_lmo, make_pairs, prompt_crop, symmetric_rotation_error
-
     from popesfm.io import load_image
 
     data = load_lmo(shared_data / "lmo")
@@ -184,8 +204,7 @@ def test_lmo_pairs(shared_data, cfg, models):
     found = 0
     for p in pairs:
         crop = prompt_crop(data, p)
-        res = estimate_pose(crop.image, load_image(data.image_path(p.frame_b)), crop.K, data.K[p.frame_b], cfg,
-                            models)
+        res = estimate_pose(crop.image, load_image(data.image_path(p.frame_b)), crop.K, data.K[p.frame_b], cfg, models)
         assert res.status in ("ok", "failed") and (res.ok or res.reason)
         if res.box is not None and box_iou(res.box, p.box_b) > 0.5:
             found += 1

@@ -4,6 +4,7 @@ Fast tests use the GT masks (``--masks``) and the SIFT matcher so they exercise 
 quantised tracks, POPE bootstrap, PnP, GTSAM BA, checkpoints, resume) in well under a minute; the default
 models and the detector run in the ``slow`` test.
 """
+
 from __future__ import annotations
 
 import json
@@ -58,9 +59,16 @@ def _gt_poses(gt):
 
 def _run(scene, out, cfg=None, **kw):
     root, gt = scene
-    return reconstruct(root / "images", root / "prompt.png", out, cfg or _fast_config(),
-                       intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]),
-                       masks=root / "masks", **kw)
+    return reconstruct(
+        root / "images",
+        root / "prompt.png",
+        out,
+        cfg or _fast_config(),
+        intrinsics=_kstr(gt["images"][0]["K"]),
+        prompt_intrinsics=_kstr(gt["prompt"]["K"]),
+        masks=root / "masks",
+        **kw,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -106,6 +114,7 @@ def test_outputs_and_report(scene, full_run):
     assert polish["max_reproj_error"] == ReconstructConfig().mapper.final_max_reproj_error > 0
     assert 0 < polish["observations_after"] <= polish["observations_before"]
     assert rec.compute_num_observations() == polish["observations_after"]
+
     def error(p, el) -> float:
         img = rec.image(el.image_id)
         return float(np.linalg.norm(img.project_point(p.xyz) - img.points2D[el.point2D_idx].xy))
@@ -197,8 +206,16 @@ def test_resume_with_other_input_images_is_refused(scene, full_run, tmp_path):
     shutil.copytree(root / "images", images)
 
     def resume():
-        return reconstruct(images, root / "prompt.png", out, _fast_config(), intrinsics=_kstr(gt["images"][0]["K"]),
-                           prompt_intrinsics=_kstr(gt["prompt"]["K"]), masks=root / "masks", resume=True)
+        return reconstruct(
+            images,
+            root / "prompt.png",
+            out,
+            _fast_config(),
+            intrinsics=_kstr(gt["images"][0]["K"]),
+            prompt_intrinsics=_kstr(gt["prompt"]["K"]),
+            masks=root / "masks",
+            resume=True,
+        )
 
     bgr = cv2.imread(str(images / "003.png"))
     cv2.imwrite(str(images / "003.png"), np.ascontiguousarray(bgr[:, ::-1]))  # another picture, same name
@@ -218,7 +235,9 @@ def test_resume_with_other_input_images_is_refused(scene, full_run, tmp_path):
 def test_a_bad_configuration_is_refused_before_any_work(scene, tmp_path):
     cfg = _fast_config()
     cfg.mapper.num_neighbors = -1  # set in Python, not through --set: reconstruct checks it too
-    with pytest.raises(ReconstructError, match=r"^bad configuration: mapper: num_neighbors must be a number at least 0") as exc:
+    with pytest.raises(
+        ReconstructError, match=r"^bad configuration: mapper: num_neighbors must be a number at least 0"
+    ) as exc:
         _run(scene, tmp_path / "out", cfg)
     assert exc.value.code == 2 and not (tmp_path / "out").exists()
 
@@ -273,8 +292,14 @@ def test_view_without_the_object_gets_a_reason(full_run):
 def test_default_models_with_detection(scene, tmp_path):
     """The product path: default offline models, the detector finds the object (no masks given)."""
     root, gt = scene
-    res = reconstruct(root / "images", root / "prompt.png", tmp_path / "out", ReconstructConfig(),
-                      intrinsics=_kstr(gt["images"][0]["K"]), prompt_intrinsics=_kstr(gt["prompt"]["K"]))
+    res = reconstruct(
+        root / "images",
+        root / "prompt.png",
+        tmp_path / "out",
+        ReconstructConfig(),
+        intrinsics=_kstr(gt["images"][0]["K"]),
+        prompt_intrinsics=_kstr(gt["prompt"]["K"]),
+    )
     # 999.png is 000.png turned by 180 degrees: it does show the object (upside down; only its GT *mask* is
     # empty, for the masks test).  The detector may find it: then its pose must be 000's camera rolled by
     # 180 degrees about the optical axis (the principal point is the image centre).
@@ -382,11 +407,12 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
     (occluders included), far fewer from a pose a few degrees off."""
     from types import SimpleNamespace
 
+    from scipy.spatial.transform import Rotation
+
     from popesfm.sfm.config import MapperConfig
     from popesfm.sfm.silhouette import silhouette_agreement
     from popesfm.sfm.state import OutputLayout
     from popesfm.sfm.views import View
-    from scipy.spatial.transform import Rotation
 
     rec = full_run.reconstruction
     run = SimpleNamespace(rec=rec, cfg=SimpleNamespace(mapper=MapperConfig()))
@@ -396,8 +422,14 @@ def test_silhouette_agreement_separates_right_and_wrong_poses(scene, full_run):
     for img in rec.images.values():
         if not img.has_pose or img.name == full_run.report["prompt"]["name"]:
             continue
-        v = View(name=img.name, path=Path(img.name), width=0, height=0, K=np.eye(3),
-                 mask_path=OutputLayout(full_run.out_dir).mask_path(img.name))
+        v = View(
+            name=img.name,
+            path=Path(img.name),
+            width=0,
+            height=0,
+            K=np.eye(3),
+            mask_path=OutputLayout(full_run.out_dir).mask_path(img.name),
+        )
         T = img.cam_from_world().matrix()
         cam = rec.camera(img.camera_id)
         assert silhouette_agreement(run, v, T, cam) >= thr
@@ -476,8 +508,9 @@ def test_off_centre_prompt_crop_gets_a_camera_colmap_triangulates_with():
     run = SimpleNamespace(prompt=prompt, report={})
     centre_prompt_camera(run, pm)
     Kc = prompt.K
-    after = pycolmap.Camera(model="PINHOLE", width=prompt.width, height=prompt.height,
-                            params=[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]])
+    after = pycolmap.Camera(
+        model="PINHOLE", width=prompt.width, height=prompt.height, params=[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]]
+    )
     assert not after.has_bogus_params(0.1, 10.0, 1.0)
     rays0 = (k0 - K[[0, 1], [2, 2]]) / K[[0, 1], [0, 1]]
     rays1 = (pm[(0, 3)].kpts0 - Kc[[0, 1], [2, 2]]) / Kc[[0, 1], [0, 1]]
@@ -494,32 +527,40 @@ def test_a_partial_mask_is_completed_by_a_right_pose_not_by_a_wrong_one(scene, f
     for the right pose and refuses a pose from elsewhere."""
     from types import SimpleNamespace
 
+    from scipy.spatial.transform import Rotation
+
     from popesfm.io import load_mask, save_mask
     from popesfm.models.loading import load_models
     from popesfm.sfm.config import MapperConfig
     from popesfm.sfm.silhouette import complete_mask, silhouette_agreement
     from popesfm.sfm.state import OutputLayout
     from popesfm.sfm.views import View
-    from scipy.spatial.transform import Rotation
 
     root, gt = scene
     rec = full_run.reconstruction
     layout = OutputLayout(tmp_path / "out")
     layout.cache.mkdir(parents=True)
     models = load_models(ReconstructConfig().models, eager=False)
-    run = SimpleNamespace(rec=rec, cfg=SimpleNamespace(mapper=MapperConfig()), layout=layout,
-                          model=lambda kind: models)
+    run = SimpleNamespace(rec=rec, cfg=SimpleNamespace(mapper=MapperConfig()), layout=layout, model=lambda kind: models)
     thr = MapperConfig().retry_min_silhouette_agreement
-    imgs = sorted((im for im in rec.images.values()
-                   if im.has_pose and im.name != full_run.report["prompt"]["name"]), key=lambda im: im.name)
+    imgs = sorted(
+        (im for im in rec.images.values() if im.has_pose and im.name != full_run.report["prompt"]["name"]),
+        key=lambda im: im.name,
+    )
     done = 0
     for img in imgs[:3]:
         full = load_mask(OutputLayout(full_run.out_dir).mask_path(img.name))
         ys, xs = np.nonzero(full)
         part = full & (np.arange(full.shape[1])[None, :] < np.percentile(xs, 35))  # the left third
         save_mask(tmp_path / f"{img.name}.part.png", part)
-        v = View(name=img.name, path=root / "images" / img.name, width=full.shape[1], height=full.shape[0],
-                 K=np.eye(3), mask_path=tmp_path / f"{img.name}.part.png")
+        v = View(
+            name=img.name,
+            path=root / "images" / img.name,
+            width=full.shape[1],
+            height=full.shape[0],
+            K=np.eye(3),
+            mask_path=tmp_path / f"{img.name}.part.png",
+        )
         T, cam = img.cam_from_world().matrix(), rec.camera(img.camera_id)
         before = silhouette_agreement(run, v, T, cam)
         assert before < thr
@@ -550,21 +591,27 @@ def test_pair_support_and_the_most_contradicted_view():
     rng = np.random.default_rng(0)
     X = rng.uniform(-0.5, 0.5, (400, 3))
     rec = pycolmap.Reconstruction()
-    Ks = {1: np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), 2: np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]])}
+    Ks = {
+        1: np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]),
+        2: np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]]),
+    }
     for cid, K in Ks.items():
         rec.add_camera_with_trivial_rig(pycolmap.Camera.create_from_model_name(cid, "PINHOLE", K[0, 0], 640, 480))
     poses, cam = {}, {1: 1, 2: 1, 3: 1, 4: 2}
     for iid, (az, r) in enumerate([(0, 3.0), (25, 3.0), (50, 3.0), (75, 5.0)], start=1):
         poses[iid] = orbit_camera(az, 30, r)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid}.png", camera_id=cam[iid], image_id=iid),
-                                         pycolmap.Rigid3d(pycolmap.Rotation3d(poses[iid][0]), poses[iid][1]))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{iid}.png", camera_id=cam[iid], image_id=iid),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(poses[iid][0]), poses[iid][1]),
+        )
     pts = {i: project(Ks[cam[i]], *poses[i], X) for i in poses}
     pairs = [VerifiedPair(a, b, pts[a], pts[b]) for a in poses for b in poses if a < b]
     support = pair_support(rec, pairs, 2.0)
     assert all(s.ratio == 1.0 and s.disagreeing == 0 and len(s.pairs) == 3 for s in support.values())
     assert most_contradicted(support, 0.5, 50, set()) is None
-    swapped = [p if p.b != 4 else VerifiedPair(p.a, p.b, pts[p.a], project(Ks[1], *poses[4], X))
-               for p in pairs]  # camera 4's points as if seen through camera 1's K
+    swapped = [
+        p if p.b != 4 else VerifiedPair(p.a, p.b, pts[p.a], project(Ks[1], *poses[4], X)) for p in pairs
+    ]  # camera 4's points as if seen through camera 1's K
     assert pair_support(rec, swapped, 2.0)[4].ratio < 0.2
     # camera 4 on the far side; one "mirror" pair (with camera 3) agrees with the wrong pose
     R, t = orbit_camera(75 + 180, 30, 5.0)
@@ -577,7 +624,7 @@ def test_pair_support_and_the_most_contradicted_view():
     assert contradicted(support, 0.5, 50) == [4]
     assert most_contradicted(support, 0.5, 50, set()) == 4
     assert most_contradicted(support, 0.5, 50, {4}) is None  # camera 1 agrees on 2 of its 3 pairs
-    assert most_contradicted(support, 0.5, 10 ** 6, set()) is None
+    assert most_contradicted(support, 0.5, 10**6, set()) is None
     assert most_contradicted(support, 0.0, 50, set()) is None
     # without camera 4's pairs nobody is contradicted
     assert all(s.ratio == 1.0 for s in pair_support(rec, pairs, 2.0, exclude={4}).values())
@@ -626,12 +673,30 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     mapper.begin_reconstruction(rec)
     report = full_run.report
     mc = MapperConfig()
-    views = [View(name=img.name, path=Path(img.name), width=0, height=0, K=np.eye(3), image_id=iid,
-                  is_prompt=img.name == report["prompt"]["name"], status="registered")
-             for iid, img in rec.images.items() if img.has_pose]
-    run = SimpleNamespace(rec=rec, mapper=mapper, cache=cache, all=views, cfg=SimpleNamespace(mapper=mc),
-                          prompt=next(v for v in views if v.is_prompt), layout=SimpleNamespace(cache=tmp_path),
-                          report={"bootstrap": {"view": report["bootstrap"]["view"]}})
+    views = [
+        View(
+            name=img.name,
+            path=Path(img.name),
+            width=0,
+            height=0,
+            K=np.eye(3),
+            image_id=iid,
+            is_prompt=img.name == report["prompt"]["name"],
+            status="registered",
+        )
+        for iid, img in rec.images.items()
+        if img.has_pose
+    ]
+    run = SimpleNamespace(
+        rec=rec,
+        mapper=mapper,
+        cache=cache,
+        all=views,
+        cfg=SimpleNamespace(mapper=mc),
+        prompt=next(v for v in views if v.is_prompt),
+        layout=SimpleNamespace(cache=tmp_path),
+        report={"bootstrap": {"view": report["bootstrap"]["view"]}},
+    )
     opts = pycolmap.IncrementalMapperOptions()
     support = pair_support(rec, pairs, mc.pair_max_error)
     assert len(support) == len(views) and min(s.ratio for s in support.values()) > 0.8
@@ -651,9 +716,15 @@ def test_a_view_its_verified_matches_contradict_is_taken_out(scene, full_run, tm
     assert s.ratio < 0.2 and s.disagreeing >= mc.contradiction_min_matches
     assert evict_contradicted(run, pairs, "x.png", opts) == [ghost.image_id]
     assert not rec.image(ghost.image_id).has_pose and ghost.status == "detected"
-    assert ghost.info["evicted"] == [{"after_registering": "x.png", "agreeing": s.agreeing,
-                                      "disagreeing": s.disagreeing, "worst_pair": ghost.info["evicted"][0]["worst_pair"],
-                                      "worst_pair_disagreeing": s.worst()[1]}]
+    assert ghost.info["evicted"] == [
+        {
+            "after_registering": "x.png",
+            "agreeing": s.agreeing,
+            "disagreeing": s.disagreeing,
+            "worst_pair": ghost.info["evicted"][0]["worst_pair"],
+            "worst_pair_disagreeing": s.worst()[1],
+        }
+    ]
     assert "mask_completed" not in ghost.info and not (tmp_path / "silhouettes" / f"{ghost.name}.png").exists()
     assert sum(v.status == "registered" for v in views) == len(views) - 1
     assert all(rec.image(v.image_id).has_pose for v in views if v is not ghost)
@@ -699,7 +770,6 @@ def test_a_ghost_registration_is_taken_out_and_registered_right(scene, full_run,
     ev = evaluate_poses(poses_of(res.reconstruction), _gt_poses(gt))
     ref = evaluate_poses(poses_of(full_run.reconstruction), _gt_poses(gt))
     assert ev["registered"] == ref["registered"] and ev["rot_err_aligned_max"] < 2.0, ev["rot_err_aligned"]
-
 
 
 @pytest.mark.parametrize("first_attempt", ["vetoed", "doubtful"])

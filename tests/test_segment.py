@@ -1,4 +1,5 @@
 """Segmenters: MobileSAM with its real shipped weights (network blocked), SAM architecture and checkpoints."""
+
 from __future__ import annotations
 
 import socket
@@ -46,8 +47,9 @@ def iou(a, b):
 @pytest.fixture(scope="module")
 def seg():
     W.set_explicit(None)
-    return S.build_segmenter("mobilesam", ModelConfig(device="cpu"),
-                             params=S.SegmenterParams(points_per_side=6, input_long_side=512))
+    return S.build_segmenter(
+        "mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6, input_long_side=512)
+    )
 
 
 def test_point_prompt(seg):
@@ -105,11 +107,12 @@ def test_embedding_cache_and_features(seg, monkeypatch):
     stride = seg.feature_stride(img.shape)
     assert f.dtype == np.float32 and f.shape[0] == 256
     assert f.shape[1:] == (int(np.ceil(240 / stride - 1e-9)), int(np.ceil(320 / stride - 1e-9)))
-    assert np.allclose(f, emb.features[0, :, :f.shape[1], :f.shape[2]].numpy())
+    assert np.allclose(f, emb.features[0, :, : f.shape[1], : f.shape[2]].numpy())
     # changed pixels are a new image: counted, and the LRU keeps at most `embedding_cache` entries
     calls = []
-    monkeypatch.setattr(seg, "_encode", lambda image: calls.append(1) or S._Embedding(emb.features, (240, 320),
-                                                                                    emb.input_hw, 0.0))
+    monkeypatch.setattr(
+        seg, "_encode", lambda image: calls.append(1) or S._Embedding(emb.features, (240, 320), emb.input_hw, 0.0)
+    )
     for k in range(seg.params.embedding_cache + 1):
         other = img.copy()
         other[0, 0, 0] ^= k + 1
@@ -120,10 +123,12 @@ def test_embedding_cache_and_features(seg, monkeypatch):
 
 
 def test_build_is_cached():
-    a = S.build_segmenter("mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6,
-                                                                                          input_long_side=512))
-    b = S.build_segmenter("mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6,
-                                                                                          input_long_side=512))
+    a = S.build_segmenter(
+        "mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6, input_long_side=512)
+    )
+    b = S.build_segmenter(
+        "mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6, input_long_side=512)
+    )
     c = S.build_segmenter("mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=4))
     assert a is b and a is not c and a.model is c.model
 
@@ -157,9 +162,11 @@ def test_mobilesam_code_is_light():
     import subprocess
     import sys
 
-    code = ("import sys, popesfm.models.segment as S; S._arch_module('mobilesam'); "
-            "bad=[m for m in sys.modules if m.split('.')[0] in ('fastapi','uvicorn','PyQt5','PySide6')]; "
-            "print(bad); sys.exit(1 if bad else 0)")
+    code = (
+        "import sys, popesfm.models.segment as S; S._arch_module('mobilesam'); "
+        "bad=[m for m in sys.modules if m.split('.')[0] in ('fastapi','uvicorn','PyQt5','PySide6')]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
 
@@ -245,8 +252,11 @@ def test_small_encoder_canvas_matches_the_full_one(seg):
 
     img, gt = synthetic_view()
     full = seg
-    seg = S.build_segmenter("mobilesam", ModelConfig(device="cpu"),
-                            params=S.SegmenterParams(points_per_side=6, input_long_side=512, encoder_canvas=512))
+    seg = S.build_segmenter(
+        "mobilesam",
+        ModelConfig(device="cpu"),
+        params=S.SegmenterParams(points_per_side=6, input_long_side=512, encoder_canvas=512),
+    )
     assert full.params.encoder_canvas == 1024 and full._small_encoder() is None
     a, b = full._embedding(img), seg._embedding(img)
     hv, wv = seg._valid_cells(b)
@@ -270,8 +280,12 @@ def test_stem_crop_gives_the_whole_canvas_embedding(seg, shape):
     import torch
 
     img, _ = synthetic_view(*shape, seed=3)
-    whole = S.SamSegmenter(seg.model, "mobilesam", params=S.SegmenterParams(input_long_side=512, stem_margin=0),
-                           resize_cls=type(seg._resize))
+    whole = S.SamSegmenter(
+        seg.model,
+        "mobilesam",
+        params=S.SegmenterParams(input_long_side=512, stem_margin=0),
+        resize_cls=type(seg._resize),
+    )
     assert seg.params.stem_margin == 32 and seg._stem_crop_encoder() is not None
     assert whole._stem_crop_encoder() is None
     a, b = whole._encode(img).features, seg._encode(img).features

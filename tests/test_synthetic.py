@@ -2,6 +2,7 @@
 
 Poses are ``cam_from_object`` (X_cam = R X_object + t, OpenCV axes); pixels in the COLMAP convention.
 """
+
 from __future__ import annotations
 
 import json
@@ -200,8 +201,7 @@ def test_sift_two_view_pose_agrees_with_gt(scene):
     n0 = (np.c_[p0, np.ones(len(p0))] @ Kinv.T)[:, :2]
     n1 = (np.c_[p1, np.ones(len(p1))] @ Kinv.T)[:, :2]
     cv2.setRNGSeed(0)
-    E, inl = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_ACCURATE, prob=0.9999,
-                                  threshold=1.0 / K[0, 0])
+    E, inl = cv2.findEssentialMat(n0, n1, np.eye(3), method=cv2.USAC_ACCURATE, prob=0.9999, threshold=1.0 / K[0, 0])
     _, R, t, _ = cv2.recoverPose(E, n0, n1, np.eye(3), mask=inl)
     R_gt = R1 @ R0.T
     t_gt = t1 - R_gt @ t0
@@ -216,8 +216,7 @@ def test_sift_two_view_pose_agrees_with_gt(scene):
     def sampson(x):
         return K[0, 0] * sampson_residual(essential_from_pose(Rotation.from_rotvec(x[:3]).as_matrix(), x[3:]), a, b)
 
-    x = least_squares(sampson, np.r_[Rotation.from_matrix(R).as_rotvec(), t.ravel()], loss="soft_l1",
-                      f_scale=0.5).x
+    x = least_squares(sampson, np.r_[Rotation.from_matrix(R).as_rotvec(), t.ravel()], loss="soft_l1", f_scale=0.5).x
     assert _rot_err_deg(Rotation.from_rotvec(x[:3]).as_matrix(), R_gt) < 0.15
 
 
@@ -274,14 +273,29 @@ def test_cli_synth_writes_and_refuses_existing(tmp_path):
     from popesfm.cli import main
 
     out = tmp_path / "scene"
-    args = ["synth", str(out), "--views", "2", "--seed", "1", "--width", "320", "--height", "240",
-            "--distractors", "3", "--elevation", "20,50", "--radius", "4.5"]
+    args = [
+        "synth",
+        str(out),
+        "--views",
+        "2",
+        "--seed",
+        "1",
+        "--width",
+        "320",
+        "--height",
+        "240",
+        "--distractors",
+        "3",
+        "--elevation",
+        "20,50",
+        "--radius",
+        "4.5",
+    ]
     runner = CliRunner()
     res = runner.invoke(main, args)
     assert res.exit_code == 0, res.output
     assert "wrote 2 views" in res.output
-    for f in ("images/000.png", "images/001.png", "prompt.png", "gt.json", "gt_masks/000.png",
-              "gt_masks/prompt.png"):
+    for f in ("images/000.png", "images/001.png", "prompt.png", "gt.json", "gt_masks/000.png", "gt_masks/prompt.png"):
         assert (out / f).is_file(), f
     g = S.load_gt(out)
     assert g["config"]["elevation_deg"] == [20.0, 50.0] and g["config"]["radius"] == 4.5
@@ -293,8 +307,9 @@ def test_cli_synth_writes_and_refuses_existing(tmp_path):
     res = runner.invoke(main, args)
     assert res.exit_code == 2 and "not empty" in res.output
     assert (out / "gt.json").read_bytes() == before
-    res = runner.invoke(main, ["synth", str(out), "--views", "1", "--seed", "2", "--width", "320", "--height",
-                               "240", "--overwrite"])
+    res = runner.invoke(
+        main, ["synth", str(out), "--views", "1", "--seed", "2", "--width", "320", "--height", "240", "--overwrite"]
+    )
     assert res.exit_code == 0, res.output
     assert (out / "gt.json").read_bytes() != before
     assert not (out / "images" / "001.png").exists()  # stale views of the previous scene are removed

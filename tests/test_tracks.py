@@ -1,4 +1,5 @@
 """Keypoint quantisation (popesfm.sfm.tracks)."""
+
 from __future__ import annotations
 
 import numpy as np

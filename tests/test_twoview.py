@@ -1,4 +1,5 @@
 """Two-view relative pose (popesfm.geometry.twoview) on exact synthetic correspondences."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -4,6 +4,7 @@ Browser tests need Debian's chromium (``make test-sysdeps`` installs it when roo
 where it is missing.  The scenes are built here: a pycolmap model of a few cameras around a ball of pure-red
 points, images, masks and a report.json as the mapper writes them (schema: popesfm/sfm/state.py).
 """
+
 from __future__ import annotations
 
 import re
@@ -17,14 +18,23 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from _browser import count_color
 from scipy.spatial.transform import Rotation
 
-from popesfm.sfm.state import OutputLayout, atomic_write_json, write_model_atomic
 from popesfm.sfm.observer import ObserverProtocol, ReconstructionObserver
-from popesfm.viewer import (LiveViewer, SceneSnapshot, ViewerConfig, camera_views_from_reconstruction, filter_points,
-                            overlay_mask, points_from_reconstruction, view_output, world_from_cam, wxyz_from_matrix)
-
-from _browser import count_color
+from popesfm.sfm.state import OutputLayout, atomic_write_json, write_model_atomic
+from popesfm.viewer import (
+    LiveViewer,
+    SceneSnapshot,
+    ViewerConfig,
+    camera_views_from_reconstruction,
+    filter_points,
+    overlay_mask,
+    points_from_reconstruction,
+    view_output,
+    world_from_cam,
+    wxyz_from_matrix,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 W, H, F = 320, 240, 300.0
@@ -48,8 +58,14 @@ def view_names(n_views: int) -> list[str]:
     return [f"{i:03d}.png" for i in range(n_views)]
 
 
-def make_reconstruction(n_views: int, n_points: int, registered: int | None = None, color=RED, seed: int = 0,
-                        n_points_shown: int | None = None) -> pycolmap.Reconstruction:
+def make_reconstruction(
+    n_views: int,
+    n_points: int,
+    registered: int | None = None,
+    color=RED,
+    seed: int = 0,
+    n_points_shown: int | None = None,
+) -> pycolmap.Reconstruction:
     """The prompt (identity pose) and ``registered`` of ``n_views`` cameras on a ring around a ball of
     ``n_points`` points (only the first ``n_points_shown`` are added); every point is seen by every camera."""
     rng = np.random.default_rng(seed)
@@ -80,14 +96,25 @@ def make_reconstruction(n_views: int, n_points: int, registered: int | None = No
 
 
 def make_report(out: Path, n_views: int, registered: int, finished: bool, n_points: int) -> dict:
-    views = [{"name": n, "status": "registered" if i < registered else "failed",
-              "reason": "" if i < registered else "too few PnP inliers (12 < 30)",
-              "num_inliers": 200 if i < registered else 12, "seconds": {}}
-             for i, n in enumerate(view_names(n_views))]
-    return {"version": 1, "images_dir": str((out / "images").resolve()),
-            "prompt": {"name": "prompt.png", "path": str((out / "prompt.png").resolve())},
-            "views": views, "totals": {"registered": registered, "views": n_views, "points": n_points},
-            "config": {}, "finished": finished}
+    views = [
+        {
+            "name": n,
+            "status": "registered" if i < registered else "failed",
+            "reason": "" if i < registered else "too few PnP inliers (12 < 30)",
+            "num_inliers": 200 if i < registered else 12,
+            "seconds": {},
+        }
+        for i, n in enumerate(view_names(n_views))
+    ]
+    return {
+        "version": 1,
+        "images_dir": str((out / "images").resolve()),
+        "prompt": {"name": "prompt.png", "path": str((out / "prompt.png").resolve())},
+        "views": views,
+        "totals": {"registered": registered, "views": n_views, "points": n_points},
+        "config": {},
+        "finished": finished,
+    }
 
 
 def write_images(out: Path, n_views: int) -> None:
@@ -104,8 +131,14 @@ def write_images(out: Path, n_views: int) -> None:
         cv2.imwrite(str(lay.mask_path(name)), m)
 
 
-def make_output(out: Path, n_views: int = 6, n_points: int = 3000, registered: int | None = None,
-                finished: bool = True, images: bool = True) -> pycolmap.Reconstruction:
+def make_output(
+    out: Path,
+    n_views: int = 6,
+    n_points: int = 3000,
+    registered: int | None = None,
+    finished: bool = True,
+    images: bool = True,
+) -> pycolmap.Reconstruction:
     """A popesfm output folder (sparse/0, report.json, images, masks) of the ring scene."""
     out = Path(out)
     registered = n_views if registered is None else registered
@@ -165,8 +198,13 @@ def test_points_fast_path_equals_attribute_path():
 
 
 def test_filter_points_and_mask_overlay():
-    snap = SceneSnapshot(xyz=np.zeros((4, 3), np.float32), rgb=np.zeros((4, 3), np.uint8), cameras=[],
-                         track_length=np.array([2, 3, 5, 8]), error=np.array([0.5, 3.0, np.nan, 1.0]))
+    snap = SceneSnapshot(
+        xyz=np.zeros((4, 3), np.float32),
+        rgb=np.zeros((4, 3), np.uint8),
+        cameras=[],
+        track_length=np.array([2, 3, 5, 8]),
+        error=np.array([0.5, 3.0, np.nan, 1.0]),
+    )
     assert filter_points(snap).all()
     assert filter_points(snap, min_track_length=4).tolist() == [False, False, True, True]
     assert filter_points(snap, max_error=1.0).tolist() == [True, False, True, True]
@@ -190,8 +228,9 @@ def test_observer_calls_are_cheap_and_throttled():
         v.on_start(view_names(8), "prompt.png")
         t0 = time.perf_counter()
         for i in range(30):
-            v.on_stage(f"{i % 8:03d}.png", "pnp", image=np.zeros((480, 640, 3), np.uint8),
-                       mask=np.ones((480, 640), bool))
+            v.on_stage(
+                f"{i % 8:03d}.png", "pnp", image=np.zeros((480, 640, 3), np.uint8), mask=np.ones((480, 640), bool)
+            )
             v.on_update(rec, report)
         loop_s = time.perf_counter() - t0
         s = v.stats
@@ -222,8 +261,9 @@ def test_view_output_follows_a_growing_folder(tmp_path):
 
 
 def test_view_cli_rejects_a_folder_that_is_not_an_output(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "popesfm", "view", str(tmp_path)], capture_output=True, text=True,
-                       timeout=60, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-m", "popesfm", "view", str(tmp_path)], capture_output=True, text=True, timeout=60, cwd=ROOT
+    )
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "not a popesfm output folder" in r.stderr
 
@@ -239,9 +279,14 @@ def test_view_command_renders_cloud_and_status_list(tmp_path, browser):
     # SIGINT at its default in the child, whatever this process inherited: a test suite started as a
     # background job (`make test &`) ignores SIGINT, the child would inherit that and Python would then
     # install no KeyboardInterrupt handler (so the Ctrl-C below would go unheard)
-    proc = subprocess.Popen([sys.executable, "-m", "popesfm", "view", str(out), "--port", "0"], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "popesfm", "view", str(out), "--port", "0"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     try:
         line = proc.stdout.readline()
         m = re.search(r"(http://127\.0\.0\.1:\d+)", line)
@@ -292,11 +337,13 @@ def test_live_viewer_shows_growth_and_flies_to_a_view(browser):
             drawn = v.version
             v.on_update(rec, report)
             # the mapper goes on with the next view; a throttled model copy is taken at one of its next calls
-            _wait(lambda: v.on_stage(f"{registered % n_views:03d}.png", "detect") or v.version > drawn,
-                  timeout=20, interval=0.2)
+            _wait(
+                lambda: v.on_stage(f"{registered % n_views:03d}.png", "detect") or v.version > drawn,
+                timeout=20,
+                interval=0.2,
+            )
             assert v.wait_until_idle(20)
-            b.wait_for(f"document.body.innerText.includes('{registered} / {n_views} views registered')",
-                       timeout=20)
+            b.wait_for(f"document.body.innerText.includes('{registered} / {n_views} views registered')", timeout=20)
             # more points drawn: at least 150 red pixels at first, then more than twice as many
             need = 150 if not counts else 2 * counts[0]
             shots = []

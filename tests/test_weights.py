@@ -1,4 +1,5 @@
 """The weight locator: search order, status table, error messages, no silent downloads."""
+
 from __future__ import annotations
 
 import socket

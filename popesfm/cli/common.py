@@ -1,5 +1,6 @@
 """What every ``popesfm`` command shares: exit codes, the one-line :class:`UserError`, the model options, the
 run summary."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -25,7 +26,6 @@ class UserError(click.ClickException):
         click.echo(f"popesfm: error: {self.format_message()}", err=True)
 
 
-
 def model_options(fn):
     """Shared options that pick the model backends (``--matcher`` etc.) and override any config key."""
     opts = [
@@ -33,24 +33,34 @@ def model_options(fn):
         click.option("--matcher", default=None, help="matcher backend (see `popesfm models`)"),
         click.option("--descriptor", default=None, help="global descriptor backend (see `popesfm models`)"),
         click.option("--device", default=None, help="auto (default: cuda if available, else cpu), cpu, cuda"),
-        click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
-                     help="explicit weight file for a model, e.g. --weights mobilesam=/w/mobile_sam.pt"),
+        click.option(
+            "--weights",
+            "weights",
+            multiple=True,
+            metavar="NAME=PATH",
+            help="explicit weight file for a model, e.g. --weights mobilesam=/w/mobile_sam.pt",
+        ),
         click.option("--allow-download", is_flag=True, help="download missing weights (needs network)"),
-        click.option("--set", "overrides", multiple=True, metavar="SECTION.KEY=VALUE",
-                     help="override any config constant, e.g. --set mapper.num_neighbors=8"),
+        click.option(
+            "--set",
+            "overrides",
+            multiple=True,
+            metavar="SECTION.KEY=VALUE",
+            help="override any config constant, e.g. --set mapper.num_neighbors=8",
+        ),
     ]
     for o in reversed(opts):
         fn = o(fn)
     return fn
 
 
-def build_model_config(model_cfg, segmenter=None, matcher=None, descriptor=None, device=None, weights=(),
-                       allow_download=False, **_ignored):
+def build_model_config(
+    model_cfg, segmenter=None, matcher=None, descriptor=None, device=None, weights=(), allow_download=False, **_ignored
+):
     """Apply the shared model options to a :class:`popesfm.config.ModelConfig` (in place) and return it."""
     from ..models import weights as W
 
-    for name, val in (("segmenter", segmenter), ("matcher", matcher), ("descriptor", descriptor),
-                      ("device", device)):
+    for name, val in (("segmenter", segmenter), ("matcher", matcher), ("descriptor", descriptor), ("device", device)):
         if val:
             setattr(model_cfg, name, val)
     paths = {}
@@ -108,9 +118,11 @@ def is_finished(out: Path) -> bool:
 
 def print_summary(report: dict, out) -> None:
     t = report.get("totals", {})
-    click.echo(f"registered {t.get('registered', 0)}/{t.get('views', 0)} views + prompt, "
-               f"{t.get('points', 0)} points, mean track length {t.get('mean_track_length', 0):.2f}, "
-               f"mean reprojection error {t.get('mean_reprojection_error', 0):.2f} px, {t.get('seconds', 0):.1f} s")
+    click.echo(
+        f"registered {t.get('registered', 0)}/{t.get('views', 0)} views + prompt, "
+        f"{t.get('points', 0)} points, mean track length {t.get('mean_track_length', 0):.2f}, "
+        f"mean reprojection error {t.get('mean_reprojection_error', 0):.2f} px, {t.get('seconds', 0):.1f} s"
+    )
     failed = [v for v in report.get("views", []) if v.get("status") != "registered"]
     for v in failed[:20]:
         click.echo(f"  {v['name']}: {v.get('status')}: {v.get('reason', '')}")

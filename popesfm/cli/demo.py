@@ -1,4 +1,5 @@
 """``popesfm demo`` and ``popesfm synth``: the synthetic scene with exact ground truth (popesfm/synthetic.py)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -6,8 +7,17 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .common import (EXIT_MISSING_WEIGHTS, UserError, apply_cli_overrides, build_model_config, first_line,
-                     is_finished, model_options, print_summary)
+from .common import (
+    EXIT_MISSING_WEIGHTS,
+    UserError,
+    apply_cli_overrides,
+    build_model_config,
+    first_line,
+    is_finished,
+    model_options,
+    print_summary,
+)
+
 
 # --- demo -------------------------------------------------------------------------------------------
 @click.command("demo")
@@ -52,8 +62,10 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
         from ..sfm.outdir import MARKER, is_output_folder
 
         if not is_output_folder(recon):
-            raise UserError(f"{recon} is not a popesfm output folder (no {MARKER} marker: made by an older popesfm, "
-                            f"or not by popesfm): delete it to run the demo again")
+            raise UserError(
+                f"{recon} is not a popesfm output folder (no {MARKER} marker: made by an older popesfm, "
+                f"or not by popesfm): delete it to run the demo again"
+            )
     overwrite = False
     if resume and not is_finished(recon):
         from ..sfm.resume import cache_settings, resume_refusal
@@ -77,24 +89,38 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
 
             live = LiveViewer(port=port)
         try:
-            res = reconstruct(scene / "images", scene / "prompt.png", recon, cfg, intrinsics=fmt(K),
-                              prompt_intrinsics=fmt(pK), resume=resume, overwrite=overwrite,
-                              observer=CompositeObserver(ProgressObserver(), live))
+            res = reconstruct(
+                scene / "images",
+                scene / "prompt.png",
+                recon,
+                cfg,
+                intrinsics=fmt(K),
+                prompt_intrinsics=fmt(pK),
+                resume=resume,
+                overwrite=overwrite,
+                observer=CompositeObserver(ProgressObserver(), live),
+            )
         except ReconstructError as exc:
             raise UserError(str(exc), code=exc.code) from None
         except MissingWeightsError as exc:
             raise UserError(str(exc), code=EXIT_MISSING_WEIGHTS) from None
         rec, report = res.reconstruction, res.report
     print_summary(report, recon)
-    gt_poses = {im["name"]: (np.asarray(im["cam_from_object"]["R"]), np.asarray(im["cam_from_object"]["t"]))
-                for im in gt["images"]}
+    gt_poses = {
+        im["name"]: (np.asarray(im["cam_from_object"]["R"]), np.asarray(im["cam_from_object"]["t"]))
+        for im in gt["images"]
+    }
     ev = evaluate_poses(poses_of(rec), gt_poses)
     click.echo("accuracy against the ground truth (gauge-free):")
-    click.echo(f"  registered {ev['registered']}/{ev['views']}, RRA@5 {ev['RRA@5']:.3f}, RRA@15 {ev['RRA@15']:.3f}, "
-               f"RTA@5 {ev['RTA@5']:.3f}, mAA@30 {ev['mAA@30']:.3f}")
+    click.echo(
+        f"  registered {ev['registered']}/{ev['views']}, RRA@5 {ev['RRA@5']:.3f}, RRA@15 {ev['RRA@15']:.3f}, "
+        f"RTA@5 {ev['RTA@5']:.3f}, mAA@30 {ev['mAA@30']:.3f}"
+    )
     if "rot_err_aligned_median" in ev:
-        click.echo(f"  rotation error after alignment: median {ev['rot_err_aligned_median']:.2f} deg, "
-                   f"max {ev['rot_err_aligned_max']:.2f} deg; ATE {100 * ev['ATE_rel']:.2f} % of the camera distance")
+        click.echo(
+            f"  rotation error after alignment: median {ev['rot_err_aligned_median']:.2f} deg, "
+            f"max {ev['rot_err_aligned_max']:.2f} deg; ATE {100 * ev['ATE_rel']:.2f} % of the camera distance"
+        )
     if live is not None:
         live.wait_forever()
 
@@ -106,12 +132,23 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
 @click.option("--seed", default=0, show_default=True, type=int, help="random seed (same seed: same files)")
 @click.option("--width", default=640, show_default=True, type=click.IntRange(64, 4096), help="image width (px)")
 @click.option("--height", default=480, show_default=True, type=click.IntRange(48, 4096), help="image height (px)")
-@click.option("--distractors", default=4, show_default=True, type=click.IntRange(0, 8),
-              help="clutter objects around the target")
-@click.option("--elevation", default="15,60", show_default=True, metavar="MIN,MAX",
-              help="camera elevation range above the ground, degrees")
-@click.option("--radius", default=4.0, show_default=True, type=click.FloatRange(min=1.5, max=50.0),
-              help="camera distance from the target (object units; the target is about 1 unit long)")
+@click.option(
+    "--distractors", default=4, show_default=True, type=click.IntRange(0, 8), help="clutter objects around the target"
+)
+@click.option(
+    "--elevation",
+    default="15,60",
+    show_default=True,
+    metavar="MIN,MAX",
+    help="camera elevation range above the ground, degrees",
+)
+@click.option(
+    "--radius",
+    default=4.0,
+    show_default=True,
+    type=click.FloatRange(min=1.5, max=50.0),
+    help="camera distance from the target (object units; the target is about 1 unit long)",
+)
 @click.option("--overwrite", is_flag=True, help="write into an existing non-empty OUT (replaces the scene files)")
 def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, overwrite):
     """Render a synthetic scene with exact ground truth into OUT.
@@ -137,8 +174,15 @@ def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, o
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise UserError(f"{out} exists and is not empty (use --overwrite to replace the scene files)")
     try:
-        cfg = SceneConfig(views=views, seed=seed, width=width, height=height, n_distractors=distractors,
-                          elevation_deg=(lo, hi), radius=radius)
+        cfg = SceneConfig(
+            views=views,
+            seed=seed,
+            width=width,
+            height=height,
+            n_distractors=distractors,
+            elevation_deg=(lo, hi),
+            radius=radius,
+        )
     except ValueError as exc:
         raise UserError(str(exc)) from None
     t0 = time.perf_counter()
@@ -150,10 +194,15 @@ def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, o
     vis = np.array([im["visible_fraction"] for im in gt["images"]])
     size = gt["object"]["size"]
     p = gt["prompt"]
-    click.echo(f"wrote {views} views ({width}x{height}) and prompt.png ({p['width']}x{p['height']}) to {out} "
-               f"in {dt:.1f} s")
-    click.echo(f"  target: box {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} object units, "
-               f"{len(gt['distractors'])} distractors")
-    click.echo(f"  visible fraction of the target: min {vis.min():.2f}, median {np.median(vis):.2f}; "
-               f"{int((vis < 0.98).sum())} views partially occluded")
+    click.echo(
+        f"wrote {views} views ({width}x{height}) and prompt.png ({p['width']}x{p['height']}) to {out} in {dt:.1f} s"
+    )
+    click.echo(
+        f"  target: box {size[0]:.2f} x {size[1]:.2f} x {size[2]:.2f} object units, "
+        f"{len(gt['distractors'])} distractors"
+    )
+    click.echo(
+        f"  visible fraction of the target: min {vis.min():.2f}, median {np.median(vis):.2f}; "
+        f"{int((vis < 0.98).sum())} views partially occluded"
+    )
     click.echo(f"  ground truth: {path / 'gt.json'} (K, cam_from_object poses, boxes), masks in {path / 'gt_masks'}")

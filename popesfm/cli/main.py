@@ -5,6 +5,7 @@ Errors the user can fix are reported as one line (``popesfm: error: ...``) with 
 (see docs/cli.md), never as a traceback.  Shared pieces: :mod:`popesfm.cli.common`; the synthetic-scene
 commands: :mod:`popesfm.cli.demo`.
 """
+
 from __future__ import annotations
 
 import sys
@@ -14,8 +15,18 @@ import click
 import numpy as np
 
 from .. import __version__
-from .common import (EXIT_FAILURE, EXIT_INTERRUPTED, EXIT_MISSING_WEIGHTS, UserError, apply_cli_overrides,
-                     build_model_config, disk_full, first_line, model_options, print_summary)
+from .common import (
+    EXIT_FAILURE,
+    EXIT_INTERRUPTED,
+    EXIT_MISSING_WEIGHTS,
+    UserError,
+    apply_cli_overrides,
+    build_model_config,
+    disk_full,
+    first_line,
+    model_options,
+    print_summary,
+)
 from .demo import demo_cmd, synth_cmd
 
 
@@ -91,8 +102,11 @@ def run() -> None:  # pragma: no cover - console entry used by `python -m popesf
     except Exception as exc:  # a bug, not bad input: one line here, the traceback on request (and in OUT/log.txt)
         if os.environ.get("POPESFM_DEBUG"):
             raise
-        click.echo(f"popesfm: error: unexpected {type(exc).__name__}: {first_line(exc)} (a run writes the "
-                   f"traceback to OUT/log.txt; POPESFM_DEBUG=1 prints it)", err=True)
+        click.echo(
+            f"popesfm: error: unexpected {type(exc).__name__}: {first_line(exc)} (a run writes the "
+            f"traceback to OUT/log.txt; POPESFM_DEBUG=1 prints it)",
+            err=True,
+        )
         sys.exit(EXIT_FAILURE)
     sys.exit(rv if isinstance(rv, int) else 0)
 
@@ -107,29 +121,74 @@ main.add_command(synth_cmd)
 # --- reconstruct ------------------------------------------------------------------------------------
 @main.command("reconstruct")
 @click.argument("images", type=click.Path(path_type=str))
-@click.option("--prompt", "prompt", required=True, type=click.Path(path_type=str),
-              help="one image of the object (a tight crop is best)")
-@click.option("--out", "out", default="popesfm_out", show_default=True, type=click.Path(path_type=str),
-              help="output folder (sparse/0, report.json, masks/, points.ply)")
-@click.option("--intrinsics", default=None, metavar="FX,FY,CX,CY",
-              help="intrinsics of the views (COLMAP pixel convention); default EXIF, else 1.2*max(w,h)")
-@click.option("--prompt-intrinsics", default=None, metavar="FX,FY,CX,CY",
-              help="intrinsics of the prompt image; default the views' focal and a centred principal point")
+@click.option(
+    "--prompt",
+    "prompt",
+    required=True,
+    type=click.Path(path_type=str),
+    help="one image of the object (a tight crop is best)",
+)
+@click.option(
+    "--out",
+    "out",
+    default="popesfm_out",
+    show_default=True,
+    type=click.Path(path_type=str),
+    help="output folder (sparse/0, report.json, masks/, points.ply)",
+)
+@click.option(
+    "--intrinsics",
+    default=None,
+    metavar="FX,FY,CX,CY",
+    help="intrinsics of the views (COLMAP pixel convention); default EXIF, else 1.2*max(w,h)",
+)
+@click.option(
+    "--prompt-intrinsics",
+    default=None,
+    metavar="FX,FY,CX,CY",
+    help="intrinsics of the prompt image; default the views' focal and a centred principal point",
+)
 @click.option("--camera-model", default=None, help="camera model of the views (default SIMPLE_RADIAL)")
-@click.option("--masks", default=None, type=click.Path(path_type=str),
-              help="folder of object masks named like the images (skips detection)")
+@click.option(
+    "--masks",
+    default=None,
+    type=click.Path(path_type=str),
+    help="folder of object masks named like the images (skips detection)",
+)
 @click.option("--use-background", is_flag=True, help="also match the static background (not object-centric)")
 @click.option("--resume", is_flag=True, help="continue an interrupted run in --out")
 @click.option("--overwrite", is_flag=True, help="start again in an existing --out")
 @click.option("--viewer", is_flag=True, help="live browser viewer of the growing reconstruction")
 @click.option("--host", default="127.0.0.1", show_default=True, help="viewer host")
 @click.option("--port", default=8080, show_default=True, type=int, help="viewer port")
-@click.option("--export", "export_formats", default=None, metavar="FORMAT[,FORMAT]",
-              help="export when done (see `popesfm export --help`), written to OUT/export/FORMAT")
+@click.option(
+    "--export",
+    "export_formats",
+    default=None,
+    metavar="FORMAT[,FORMAT]",
+    help="export when done (see `popesfm export --help`), written to OUT/export/FORMAT",
+)
 @click.option("--quiet", is_flag=True, help="no progress bar")
 @model_options
-def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_model, masks, use_background,
-                    resume, overwrite, viewer, host, port, export_formats, quiet, overrides, **model_kw):
+def reconstruct_cmd(
+    images,
+    prompt,
+    out,
+    intrinsics,
+    prompt_intrinsics,
+    camera_model,
+    masks,
+    use_background,
+    resume,
+    overwrite,
+    viewer,
+    host,
+    port,
+    export_formats,
+    quiet,
+    overrides,
+    **model_kw,
+):
     """Reconstruct the prompted object from a folder of unposed photos.
 
     Writes OUT/sparse/0 (pycolmap model, prompt camera = world frame), OUT/report.json (per-view status
@@ -166,8 +225,18 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         live = LiveViewer(host=host, port=port)
     observer = CompositeObserver(ProgressObserver(enabled=not quiet), live)
     try:
-        result = reconstruct(images, prompt, out, cfg, intrinsics=intrinsics, prompt_intrinsics=prompt_intrinsics,
-                             masks=masks, resume=resume, overwrite=overwrite, observer=observer)
+        result = reconstruct(
+            images,
+            prompt,
+            out,
+            cfg,
+            intrinsics=intrinsics,
+            prompt_intrinsics=prompt_intrinsics,
+            masks=masks,
+            resume=resume,
+            overwrite=overwrite,
+            observer=observer,
+        )
     except ReconstructError as exc:
         raise UserError(str(exc), code=exc.code) from None
     except MissingWeightsError as exc:
@@ -176,16 +245,17 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
         raise UserError(str(exc)) from None
     except (OSError, RuntimeError) as exc:
         if disk_full(exc, out):
-            raise UserError(f"disk full while writing {out} ({first_line(exc)}); the previous checkpoint is "
-                            f"intact: free some space and run again with --resume", code=EXIT_FAILURE) from None
+            raise UserError(
+                f"disk full while writing {out} ({first_line(exc)}); the previous checkpoint is "
+                f"intact: free some space and run again with --resume",
+                code=EXIT_FAILURE,
+            ) from None
         if isinstance(exc, OSError) and exc.filename:  # e.g. an unwritable --out
             raise UserError(f"cannot write {exc.filename}: {exc.strerror or exc}", code=EXIT_FAILURE) from None
         raise
     print_summary(result.report, out)
     if export_formats:
-        from ..export import export_output
-
-        from ..export import ExportError
+        from ..export import ExportError, export_output
 
         for fmt in [f.strip() for f in export_formats.split(",") if f.strip()]:
             dest = Path(out) / "export" / fmt
@@ -199,21 +269,30 @@ def reconstruct_cmd(images, prompt, out, intrinsics, prompt_intrinsics, camera_m
     if result.num_registered == 0:
         sys.exit(EXIT_FAILURE)
     if not result.report.get("totals", {}).get("points"):  # cameras without a single 3-D point: degenerate
-        click.echo("popesfm: error: no 3-D point survived filtering, so the registered poses are not supported "
-                   "by any structure; the views probably show too little parallax (details in "
-                   f"{Path(out) / 'report.json'})", err=True)
+        click.echo(
+            "popesfm: error: no 3-D point survived filtering, so the registered poses are not supported "
+            "by any structure; the views probably show too little parallax (details in "
+            f"{Path(out) / 'report.json'})",
+            err=True,
+        )
         sys.exit(EXIT_FAILURE)
 
 
 # --- view -------------------------------------------------------------------------------------------
 @main.command("view")
 @click.argument("out", type=click.Path(path_type=str))
-@click.option("--host", default="127.0.0.1", show_default=True,
-              help="address to serve on (0.0.0.0: reachable from other machines)")
-@click.option("--port", default=8080, show_default=True, type=int,
-              help="port (the next free one when taken; 0: any free port)")
-@click.option("--poll", default=1.0, show_default=True, type=float,
-              help="seconds between re-reads of an unfinished output folder")
+@click.option(
+    "--host",
+    default="127.0.0.1",
+    show_default=True,
+    help="address to serve on (0.0.0.0: reachable from other machines)",
+)
+@click.option(
+    "--port", default=8080, show_default=True, type=int, help="port (the next free one when taken; 0: any free port)"
+)
+@click.option(
+    "--poll", default=1.0, show_default=True, type=float, help="seconds between re-reads of an unfinished output folder"
+)
 def view_cmd(out, host, port, poll):
     """Open a reconstruction output folder (finished or still running) in the browser.
 
@@ -229,8 +308,9 @@ def view_cmd(out, host, port, poll):
     if not 0 <= port <= 65535:
         raise UserError(f"--port {port}: not a port number")
     try:
-        viewer = view_output(out, host=host, port=port, config=ViewerConfig(poll_s=max(0.1, poll)), block=False,
-                             verbose=False)
+        viewer = view_output(
+            out, host=host, port=port, config=ViewerConfig(poll_s=max(0.1, poll)), block=False, verbose=False
+        )
     except (FileNotFoundError, ValueError) as exc:
         raise UserError(str(exc)) from None
     except RuntimeError as exc:  # pycolmap could not parse the model
@@ -244,29 +324,68 @@ def view_cmd(out, host, port, poll):
 # --- export -----------------------------------------------------------------------------------------
 @main.command("export")
 @click.argument("out", type=click.Path(path_type=str))
-@click.option("--format", "formats", required=True, metavar="FORMAT[,FORMAT]",
-              help="colmap-bin, colmap-text, nerfstudio, instant-ngp, ply, bop, onepose (several: one "
-                   "subfolder of --to each)")
+@click.option(
+    "--format",
+    "formats",
+    required=True,
+    metavar="FORMAT[,FORMAT]",
+    help="colmap-bin, colmap-text, nerfstudio, instant-ngp, ply, bop, onepose (several: one subfolder of --to each)",
+)
 @click.option("--to", "to", required=True, type=click.Path(path_type=str), help="folder to write to")
-@click.option("--frame", type=click.Choice(["prompt", "canonical"]), default="prompt", show_default=True,
-              help="prompt: the prompt camera's frame; canonical: origin at the object's robust centre, "
-                   "PCA axes, unit = its diameter")
-@click.option("--object-size", type=float, default=None, metavar="METRES",
-              help="the object's diameter in metres: metric units (BOP in mm)")
-@click.option("--keep-coords", is_flag=True,
-              help="nerfstudio / instant-ngp: keep the frame's axes (no z-up turn, no recentring/rescaling)")
+@click.option(
+    "--frame",
+    type=click.Choice(["prompt", "canonical"]),
+    default="prompt",
+    show_default=True,
+    help="prompt: the prompt camera's frame; canonical: origin at the object's robust centre, "
+    "PCA axes, unit = its diameter",
+)
+@click.option(
+    "--object-size",
+    type=float,
+    default=None,
+    metavar="METRES",
+    help="the object's diameter in metres: metric units (BOP in mm)",
+)
+@click.option(
+    "--keep-coords",
+    is_flag=True,
+    help="nerfstudio / instant-ngp: keep the frame's axes (no z-up turn, no recentring/rescaling)",
+)
 @click.option("--voxel-size", type=float, default=None, help="ply: voxel downsampling, in the frame's units")
-@click.option("--copy-images/--link-images", "copy_images", default=True, show_default=True,
-              help="copy the images into --to or symlink them")
-@click.option("--include-prompt", is_flag=True,
-              help="also export the prompt crop as a view (COLMAP exports always contain it)")
+@click.option(
+    "--copy-images/--link-images",
+    "copy_images",
+    default=True,
+    show_default=True,
+    help="copy the images into --to or symlink them",
+)
+@click.option(
+    "--include-prompt", is_flag=True, help="also export the prompt crop as a view (COLMAP exports always contain it)"
+)
 @click.option("--alpha-masks", is_flag=True, help="instant-ngp: RGBA images with the object mask as alpha")
 @click.option("--aabb-scale", type=int, default=None, help="instant-ngp: aabb_scale (default 32)")
 @click.option("--obj-id", type=int, default=None, help="bop: object id (default 1)")
-@click.option("--overwrite", is_flag=True,
-              help="write into a non-empty --to: replace the files the export writes, keep the others")
-def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, copy_images, include_prompt,
-               alpha_masks, aabb_scale, obj_id, overwrite):
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="write into a non-empty --to: replace the files the export writes, keep the others",
+)
+def export_cmd(
+    out,
+    formats,
+    to,
+    frame,
+    object_size,
+    keep_coords,
+    voxel_size,
+    copy_images,
+    include_prompt,
+    alpha_masks,
+    aabb_scale,
+    obj_id,
+    overwrite,
+):
     """Export a reconstruction output folder OUT to the formats other tools read.
 
     Conventions of every format (axes, units, file layout) are in docs/formats.md. Poses are the model's
@@ -279,9 +398,15 @@ def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, co
         fmts = parse_formats(formats)
     except ExportError as exc:
         raise UserError(str(exc)) from None
-    wanted = {"keep_coords": keep_coords or None, "voxel_size": voxel_size,
-              "link_images": (not copy_images) or None, "include_prompt": include_prompt or None,
-              "alpha_masks": alpha_masks or None, "aabb_scale": aabb_scale, "obj_id": obj_id}
+    wanted = {
+        "keep_coords": keep_coords or None,
+        "voxel_size": voxel_size,
+        "link_images": (not copy_images) or None,
+        "include_prompt": include_prompt or None,
+        "alpha_masks": alpha_masks or None,
+        "aabb_scale": aabb_scale,
+        "obj_id": obj_id,
+    }
     opts = {}
     for k, v in wanted.items():
         if v is None:
@@ -302,14 +427,18 @@ def export_cmd(out, formats, to, frame, object_size, keep_coords, voxel_size, co
 # --- models -----------------------------------------------------------------------------------------
 @main.command("models")
 @click.option("--json", "as_json", is_flag=True, help="print the table as JSON")
-@click.option("--weights", "weights", multiple=True, metavar="NAME=PATH",
-              help="explicit weight file to take into account, e.g. --weights loftr=/w/loftr_outdoor.ckpt")
+@click.option(
+    "--weights",
+    "weights",
+    multiple=True,
+    metavar="NAME=PATH",
+    help="explicit weight file to take into account, e.g. --weights loftr=/w/loftr_outdoor.ckpt",
+)
 def models_cmd(as_json, weights):
     """List every model backend, whether its weights are available here, and from where."""
     import json
 
     from ..config import ModelConfig
-
     from ..models.catalog import backend_rows
 
     build_model_config(ModelConfig(), weights=weights)
@@ -317,10 +446,9 @@ def models_cmd(as_json, weights):
     if as_json:
         click.echo(json.dumps({"backends": rows, "notes": notes}, indent=2))
         return
+    from rich import box
     from rich.console import Console
     from rich.table import Table
-
-    from rich import box
 
     table = Table(title="popesfm model backends (* = default; --json for full paths)", box=box.SIMPLE_HEAD)
     for col in ("kind", "name", "default", "weights", "from", "description"):
@@ -335,16 +463,17 @@ def models_cmd(as_json, weights):
         console.print(f"note: {n}")
     missing = [r["name"] for r in rows if not r["available"]]
     if missing:
-        console.print("weights of " + ", ".join(missing) + " are not on this machine: pass --weights NAME=PATH, "
-                      "set POPESFM_WEIGHTS_DIR, or use --allow-download where there is network.")
+        console.print(
+            "weights of " + ", ".join(missing) + " are not on this machine: pass --weights NAME=PATH, "
+            "set POPESFM_WEIGHTS_DIR, or use --allow-download where there is network."
+        )
 
 
 # --- pose / pose-batch (popesfm/pose.py) ------------------------------------------------------------
 def _pose_config(model_kw, overrides, object_size=None):
-    from ..pose import PoseConfig
-
     from ..models.catalog import check_models
     from ..models.weights import MissingWeightsError
+    from ..pose import PoseConfig
 
     cfg = PoseConfig()
     build_model_config(cfg.models, **model_kw)
@@ -374,19 +503,32 @@ def _parse_K_option(text, name):
 @main.command("pose")
 @click.option("--prompt", required=True, type=click.Path(path_type=str), help="image of the object (a tight crop)")
 @click.option("--target", required=True, type=click.Path(path_type=str), help="image that contains the object")
-@click.option("--prompt-K", "prompt_k", default=None, metavar="FX,FY,CX,CY",
-              help="prompt intrinsics (COLMAP pixel convention); default: EXIF focal, else 1.2*max(w,h), centred")
+@click.option(
+    "--prompt-K",
+    "prompt_k",
+    default=None,
+    metavar="FX,FY,CX,CY",
+    help="prompt intrinsics (COLMAP pixel convention); default: EXIF focal, else 1.2*max(w,h), centred",
+)
 @click.option("--target-K", "target_k", default=None, metavar="FX,FY,CX,CY", help="target intrinsics (same rules)")
-@click.option("--prompt-mask", default=None, type=click.Path(path_type=str),
-              help="object mask of the prompt (255 = object); default: segmented with MobileSAM")
-@click.option("--object-size", default=None, type=float,
-              help="the object's largest 3-D extent: makes t metric (same unit)")
+@click.option(
+    "--prompt-mask",
+    default=None,
+    type=click.Path(path_type=str),
+    help="object mask of the prompt (255 = object); default: segmented with MobileSAM",
+)
+@click.option(
+    "--object-size", default=None, type=float, help="the object's largest 3-D extent: makes t metric (same unit)"
+)
 @click.option("--json", "json_out", default=None, type=click.Path(path_type=str), help="write the result as JSON")
-@click.option("--save-vis", default=None, type=click.Path(path_type=str),
-              help="folder for pictures of the proposals, the retrieved mask and the matches")
+@click.option(
+    "--save-vis",
+    default=None,
+    type=click.Path(path_type=str),
+    help="folder for pictures of the proposals, the retrieved mask and the matches",
+)
 @model_options
-def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_out, save_vis, overrides,
-             **model_kw):
+def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_out, save_vis, overrides, **model_kw):
     """Relative camera pose between a prompt image of an object and a target image (POPE).
 
     Prints R and t with X_target = R @ X_prompt + t (OpenCV camera axes; t unit-norm unless --object-size),
@@ -409,12 +551,16 @@ def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_
         raise UserError(str(exc)) from None
     if Kp is None:
         Kp, src = default_K(p_img.shape, prompt)
-        click.echo(f"popesfm: warning: no --prompt-K; using {src}: f={Kp[0, 0]:.1f}, c=({Kp[0, 2]:.1f}, "
-                   f"{Kp[1, 2]:.1f})", err=True)
+        click.echo(
+            f"popesfm: warning: no --prompt-K; using {src}: f={Kp[0, 0]:.1f}, c=({Kp[0, 2]:.1f}, {Kp[1, 2]:.1f})",
+            err=True,
+        )
     if Kt is None:
         Kt, src = default_K(t_img.shape, target)
-        click.echo(f"popesfm: warning: no --target-K; using {src}: f={Kt[0, 0]:.1f}, c=({Kt[0, 2]:.1f}, "
-                   f"{Kt[1, 2]:.1f})", err=True)
+        click.echo(
+            f"popesfm: warning: no --target-K; using {src}: f={Kt[0, 0]:.1f}, c=({Kt[0, 2]:.1f}, {Kt[1, 2]:.1f})",
+            err=True,
+        )
     try:
         models = load_models(cfg)
     except MissingWeightsError as exc:
@@ -432,15 +578,22 @@ def pose_cmd(prompt, target, prompt_k, target_k, prompt_mask, object_size, json_
         from scipy.spatial.transform import Rotation
 
         ang = float(np.degrees(np.linalg.norm(Rotation.from_matrix(res.R).as_rotvec())))
-        click.echo(f"status: ok ({res.model}, {res.num_inliers}/{res.num_matches} inlier matches)"
-                   + (f"; {res.reason}" if res.reason else ""))
+        click.echo(
+            f"status: ok ({res.model}, {res.num_inliers}/{res.num_matches} inlier matches)"
+            + (f"; {res.reason}" if res.reason else "")
+        )
         click.echo(f"rotation: {ang:.2f} deg; R = {np.round(res.R, 5).tolist()}")
         click.echo(f"t{' (metric)' if res.metric else ' (unit)'} = {np.round(res.t, 5).tolist()}")
     else:
         click.echo(f"status: failed: {res.reason}")
     if res.box is not None:
-        what = ("global cosine" if cfg.detect.mode == "global-only" or cfg.detect.select == "subject"
-                else "matches" if cfg.detect.mode == "whole-image" else "criterion")
+        what = (
+            "global cosine"
+            if cfg.detect.mode == "global-only" or cfg.detect.select == "subject"
+            else "matches"
+            if cfg.detect.mode == "whole-image"
+            else "criterion"
+        )
         click.echo(f"box: {[round(float(v), 1) for v in res.box]}  ({what} {res.score:.3f})")
     click.echo("seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in res.seconds.items()))
     if not res.ok:

@@ -22,6 +22,7 @@ What is here
   :func:`symmetries_from_models_info` -- errors that ignore an object's symmetries (BOP ``models_info``
   ``symmetries_discrete`` / ``symmetries_continuous``), for LINEMOD-Occluded.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -47,8 +48,9 @@ def rotation_error(R_pred: np.ndarray, R_gt: np.ndarray) -> float:
     rotations ``X_b = R X_a + t``).  Computed by :func:`popesfm.geometry.rotations.rotation_difference_deg`
     (numerically stable near 0 and 180 degrees; never NaN for a slightly non-orthonormal input).
     """
-    return rotation_difference_deg(np.asarray(R_pred, dtype=np.float64).reshape(3, 3),
-                                   np.asarray(R_gt, dtype=np.float64).reshape(3, 3))
+    return rotation_difference_deg(
+        np.asarray(R_pred, dtype=np.float64).reshape(3, 3), np.asarray(R_gt, dtype=np.float64).reshape(3, 3)
+    )
 
 
 def vector_angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -75,8 +77,9 @@ def translation_direction_error(t_pred: np.ndarray, t_gt: np.ndarray, ambiguous:
     return theta
 
 
-def pose_error(R_pred: np.ndarray, t_pred: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray,
-               ambiguous: bool = True) -> float:
+def pose_error(
+    R_pred: np.ndarray, t_pred: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, ambiguous: bool = True
+) -> float:
     """``max(rotation error, translation-direction error)`` in degrees (the quantity SuperGlue's AUC uses).
 
     A NaN translation error (zero-length translation) counts as :data:`FAILURE_DEG`.
@@ -98,8 +101,9 @@ def _is_failed(x: Any) -> bool:
     return a.size == 0 or not np.all(np.isfinite(a))
 
 
-def relative_pose_errors(pred: Pose | None, gt: Pose, ambiguous: bool = True,
-                         failure: float = FAILURE_DEG) -> tuple[float, float]:
+def relative_pose_errors(
+    pred: Pose | None, gt: Pose, ambiguous: bool = True, failure: float = FAILURE_DEG
+) -> tuple[float, float]:
     """Rotation and translation-direction errors (degrees) of one relative pose estimate.
 
     ``pred`` and ``gt`` are ``(R, t)`` with ``X_b = R @ X_a + t``.  A failed estimate -- ``pred`` is
@@ -127,8 +131,9 @@ def errors_with_failures(errors: Sequence[float | None], failure: float = FAILUR
 # ---------------------------------------------------------------------------------------------------
 def _as_errors(errors: Sequence[float | None] | np.ndarray) -> np.ndarray:
     """Errors as float64 with ``None`` / NaN mapped to +inf (never counted as accurate)."""
-    a = np.array([np.inf if e is None else float(e) for e in np.asarray(errors, dtype=object).ravel()],
-                 dtype=np.float64)
+    a = np.array(
+        [np.inf if e is None else float(e) for e in np.asarray(errors, dtype=object).ravel()], dtype=np.float64
+    )
     a[np.isnan(a)] = np.inf
     return a
 
@@ -181,8 +186,11 @@ def pose_auc(errors: Sequence[float | None] | np.ndarray, thresholds: Sequence[f
     return out
 
 
-def summarize(errors: Sequence[float | None] | np.ndarray, thresholds: Sequence[float] = (5, 10, 15, 30),
-              auc_thresholds: Sequence[float] = (5, 10, 20)) -> dict[str, float]:
+def summarize(
+    errors: Sequence[float | None] | np.ndarray,
+    thresholds: Sequence[float] = (5, 10, 15, 30),
+    auc_thresholds: Sequence[float] = (5, 10, 20),
+) -> dict[str, float]:
     """Acc@k, AUC@k and the median of a list of errors (degrees), keyed ``acc@5``, ``auc@5``, ``median``."""
     out: dict[str, float] = {f"acc@{k:g}": accuracy_at(errors, k) for k in thresholds}
     out.update({f"auc@{k:g}": v for k, v in zip(auc_thresholds, pose_auc(errors, auc_thresholds))})
@@ -205,8 +213,9 @@ def relative_pose(pose_a: Pose, pose_b: Pose) -> Pose:
     return R, tb - R @ ta
 
 
-def pairwise_errors(pred: Mapping[Any, Pose | None], gt: Mapping[Any, Pose],
-                    ambiguous: bool = True) -> tuple[np.ndarray, np.ndarray, list[tuple[Any, Any]]]:
+def pairwise_errors(
+    pred: Mapping[Any, Pose | None], gt: Mapping[Any, Pose], ambiguous: bool = True
+) -> tuple[np.ndarray, np.ndarray, list[tuple[Any, Any]]]:
     """Relative rotation and translation-direction errors (degrees) of every pair of GT views ``i < j``.
 
     ``pred`` and ``gt`` map a view key (e.g. the image name) to its ``cam_from_world`` ``(R, t)``; the
@@ -236,8 +245,12 @@ def pairwise_errors(pred: Mapping[Any, Pose | None], gt: Mapping[Any, Pose],
     return np.array(rot, dtype=np.float64), np.array(trans, dtype=np.float64), pairs
 
 
-def rra_rta(pred: Mapping[Any, Pose | None], gt: Mapping[Any, Pose],
-            thresholds: Sequence[float] = (5, 15, 30), ambiguous: bool = True) -> dict[str, float]:
+def rra_rta(
+    pred: Mapping[Any, Pose | None],
+    gt: Mapping[Any, Pose],
+    thresholds: Sequence[float] = (5, 15, 30),
+    ambiguous: bool = True,
+) -> dict[str, float]:
     """VGGSfM-style multi-view metrics over all pairs of GT views.
 
     Returns ``RRA@k`` and ``RTA@k`` (fractions of pairs whose relative rotation / relative translation
@@ -263,8 +276,9 @@ def rra_rta(pred: Mapping[Any, Pose | None], gt: Mapping[Any, Pose],
 # ---------------------------------------------------------------------------------------------------
 def camera_centers(poses: Sequence[Pose]) -> np.ndarray:
     """(N, 3) camera centres ``C = -R^T t`` of ``cam_from_world`` poses."""
-    return np.array([-np.asarray(R, float).reshape(3, 3).T @ np.asarray(t, float).reshape(3)
-                     for R, t in poses], dtype=np.float64).reshape(-1, 3)
+    return np.array(
+        [-np.asarray(R, float).reshape(3, 3).T @ np.asarray(t, float).reshape(3) for R, t in poses], dtype=np.float64
+    ).reshape(-1, 3)
 
 
 def umeyama_sim3(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
@@ -308,8 +322,15 @@ def ate(pred_centers: np.ndarray, gt_centers: np.ndarray, with_scale: bool = Tru
     s, R, t = umeyama_sim3(pred_centers, gt_centers, with_scale=with_scale)
     aligned = (s * (R @ np.asarray(pred_centers, float).reshape(-1, 3).T)).T + t
     err = np.linalg.norm(aligned - np.asarray(gt_centers, float).reshape(-1, 3), axis=1)
-    return {"rmse": float(np.sqrt(np.mean(err ** 2))), "mean": float(err.mean()),
-            "median": float(np.median(err)), "max": float(err.max()), "scale": s, "R": R, "t": t}
+    return {
+        "rmse": float(np.sqrt(np.mean(err**2))),
+        "mean": float(err.mean()),
+        "median": float(np.median(err)),
+        "max": float(err.max()),
+        "scale": s,
+        "R": R,
+        "t": t,
+    }
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -363,8 +384,7 @@ def symmetries_from_models_info(info: Mapping[str, Any], continuous_steps: int =
     return [c @ d for c in cont for d in disc]
 
 
-def symmetric_rotation_error(R_pred: np.ndarray, R_gt: np.ndarray,
-                             symmetries: Sequence[Any] = ()) -> float:
+def symmetric_rotation_error(R_pred: np.ndarray, R_gt: np.ndarray, symmetries: Sequence[Any] = ()) -> float:
     """Smallest rotation error (degrees) of ``R_pred`` against the symmetric equivalents of ``R_gt``.
 
     ``R_pred``, ``R_gt``: object-to-camera (``cam_from_object``) rotations.  ``symmetries``: 4x4 (or flat
@@ -378,9 +398,14 @@ def symmetric_rotation_error(R_pred: np.ndarray, R_gt: np.ndarray,
     return float(min(errs))
 
 
-def symmetric_relative_pose_error(pred: Pose | None, gt_a: Pose, gt_b: Pose,
-                                  symmetries: Sequence[Any] = (), ambiguous: bool = True,
-                                  failure: float = FAILURE_DEG) -> tuple[float, float]:
+def symmetric_relative_pose_error(
+    pred: Pose | None,
+    gt_a: Pose,
+    gt_b: Pose,
+    symmetries: Sequence[Any] = (),
+    ambiguous: bool = True,
+    failure: float = FAILURE_DEG,
+) -> tuple[float, float]:
     """Relative-pose errors (degrees) that do not penalise an object's symmetries (two-view, POPE task).
 
     ``gt_a``, ``gt_b``: object-to-camera poses ``(R, t)`` of the object in views a and b (BOP

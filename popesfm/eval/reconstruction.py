@@ -4,6 +4,7 @@ Poses are ``cam_from_world`` (OpenCV axes) on both sides; the GT world frame may
 reconstruction's (prompt frame, arbitrary scale): pairwise metrics (RRA/RTA, mAA) are gauge-free, and the
 absolute rotation errors are taken after the Sim(3) alignment of camera centres (Umeyama).
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping

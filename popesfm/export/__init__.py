@@ -14,6 +14,7 @@ Entry point: :func:`export_output`.  Formats (docs/formats.md has every conventi
 
 Every exporter also writes ``export_info.json`` (frame, units, scale) next to its files.
 """
+
 from __future__ import annotations
 
 import os
@@ -38,8 +39,19 @@ FORMAT_OPTIONS: dict[str, set[str]] = {
     "onepose": {"seq", "include_prompt", "nb_neighbors", "std_ratio"},
 }
 
-__all__ = ["FORMATS", "FORMAT_OPTIONS", "FRAMES", "ExportError", "MissingImagesError", "ExportFrame", "Source",
-           "export_output", "load_source", "make_frame", "parse_formats"]
+__all__ = [
+    "FORMATS",
+    "FORMAT_OPTIONS",
+    "FRAMES",
+    "ExportError",
+    "MissingImagesError",
+    "ExportFrame",
+    "Source",
+    "export_output",
+    "load_source",
+    "make_frame",
+    "parse_formats",
+]
 
 
 def parse_formats(fmt: str | Sequence[str]) -> list[str]:
@@ -58,9 +70,15 @@ def parse_formats(fmt: str | Sequence[str]) -> list[str]:
     return out
 
 
-def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str | os.PathLike,
-                  frame: str = "prompt", object_size: float | None = None, overwrite: bool = False,
-                  **opts: Any) -> dict[str, Any]:
+def export_output(
+    out_dir: str | os.PathLike,
+    fmt: str | Sequence[str],
+    to: str | os.PathLike,
+    frame: str = "prompt",
+    object_size: float | None = None,
+    overwrite: bool = False,
+    **opts: Any,
+) -> dict[str, Any]:
     """Export the reconstruction in ``out_dir`` (a popesfm ``OUT/``) to ``to`` in one or more formats.
 
     ``fmt``: one format or several (comma-separated string or list); with one format the files go
@@ -104,8 +122,10 @@ def export_output(out_dir: str | os.PathLike, fmt: str | Sequence[str], to: str 
     if to.exists() and not to.is_dir():
         raise ExportError(f"{to} exists and is not a folder")
     if to.is_dir() and any(to.iterdir()) and not overwrite:
-        raise ExportError(f"{to} exists and is not empty; choose a new or empty folder, or pass --overwrite to "
-                          f"replace the files the export writes (other files there are kept)")
+        raise ExportError(
+            f"{to} exists and is not empty; choose a new or empty folder, or pass --overwrite to "
+            f"replace the files the export writes (other files there are kept)"
+        )
     results: dict[str, Any] = {}
     for f in formats:
         dest = to if len(formats) == 1 else to / f

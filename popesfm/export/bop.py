@@ -47,6 +47,7 @@ The box is the axis-aligned box (in the object frame) of the cleaned points -- t
 object in the canonical frame -- with OnePose's corner order: (-x,-y,-z), (+x,-y,-z), (+x,-y,+z),
 (-x,-y,+z), (-x,+y,-z), (+x,+y,-z), (+x,+y,+z), (-x,+y,+z).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -55,9 +56,22 @@ from typing import Any
 import numpy as np
 
 from ..io import write_ply
-from .common import (RegisteredView, Source, check_image_sizes, check_images, has_distortion, pinhole_K,
-                     pinhole_params, read_mask, read_rgb, undistort, undistort_maps, write_json,
-                     write_mask_png, write_png)
+from .common import (
+    RegisteredView,
+    Source,
+    check_image_sizes,
+    check_images,
+    has_distortion,
+    pinhole_K,
+    pinhole_params,
+    read_mask,
+    read_rgb,
+    undistort,
+    undistort_maps,
+    write_json,
+    write_mask_png,
+    write_png,
+)
 from .frames import ExportFrame, inlier_mask
 
 
@@ -73,8 +87,19 @@ def box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """(8, 3) corners of the box [lo, hi] in OnePose's order (see module docstring)."""
     x0, y0, z0 = lo
     x1, y1, z1 = hi
-    return np.array([[x0, y0, z0], [x1, y0, z0], [x1, y0, z1], [x0, y0, z1],
-                     [x0, y1, z0], [x1, y1, z0], [x1, y1, z1], [x0, y1, z1]], dtype=np.float64)
+    return np.array(
+        [
+            [x0, y0, z0],
+            [x1, y0, z0],
+            [x1, y0, z1],
+            [x0, y0, z1],
+            [x0, y1, z0],
+            [x1, y1, z0],
+            [x1, y1, z1],
+            [x0, y1, z1],
+        ],
+        dtype=np.float64,
+    )
 
 
 def _units(frame: ExportFrame, metric_factor: float, metric_name: str) -> tuple[float, str]:
@@ -124,9 +149,17 @@ def _bbox_xywh(u: np.ndarray, v: np.ndarray) -> list[int]:
     return [x0, y0, x1 - x0, y1 - y0]
 
 
-def export_bop(src: Source, frame: ExportFrame, to: Path, obj_id: int = 1, scene_id: int = 1,
-               split: str = "test", include_prompt: bool = False, nb_neighbors: int = 20,
-               std_ratio: float = 2.0) -> dict[str, Any]:
+def export_bop(
+    src: Source,
+    frame: ExportFrame,
+    to: Path,
+    obj_id: int = 1,
+    scene_id: int = 1,
+    split: str = "test",
+    include_prompt: bool = False,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> dict[str, Any]:
     """Write a one-scene BOP dataset under ``to`` (layout in the module docstring)."""
     views = src.select(include_prompt)
     check_images(views)
@@ -146,8 +179,7 @@ def export_bop(src: Source, frame: ExportFrame, to: Path, obj_id: int = 1, scene
         key = str(im_id)
         names[key] = v.name
         scene_camera[key] = {"cam_K": K.ravel().tolist()}
-        scene_gt[key] = [{"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": (factor * t).tolist(),
-                          "obj_id": int(obj_id)}]
+        scene_gt[key] = [{"cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": (factor * t).tolist(), "obj_id": int(obj_id)}]
         writer.image(v, scene / "rgb" / f"{im_id:06d}.png")
         info: dict[str, Any] = {}
         if len(pts):
@@ -162,31 +194,58 @@ def export_bop(src: Source, frame: ExportFrame, to: Path, obj_id: int = 1, scene
             ys, xs = np.nonzero(mk)
             info["px_count_visib"] = int(len(xs))
             # box of whole pixels (x, y, w, h); BOP writes [-1, -1, -1, -1] for an empty mask
-            info["bbox_visib"] = ([int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1),
-                                   int(ys.max() - ys.min() + 1)] if len(xs) else [-1, -1, -1, -1])
+            info["bbox_visib"] = (
+                [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+                if len(xs)
+                else [-1, -1, -1, -1]
+            )
         scene_gt_info[key] = [info]
-    write_json(to / f"{split}_targets_bop19.json",
-               [{"im_id": int(i), "inst_count": 1, "obj_id": int(obj_id), "scene_id": int(scene_id)} for i in ids])
+    write_json(
+        to / f"{split}_targets_bop19.json",
+        [{"im_id": int(i), "inst_count": 1, "obj_id": int(obj_id), "scene_id": int(scene_id)} for i in ids],
+    )
     write_json(scene / "scene_camera.json", scene_camera)
     write_json(scene / "scene_gt.json", scene_gt)
     write_json(scene / "scene_gt_info.json", scene_gt_info)
     if len(pts):
         P = pts * factor
         lo, hi = P.min(0), P.max(0)
-        write_json(to / "models_info.json", {str(obj_id): {
-            "diameter": frame.diameter_in_frame * factor, "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
-            "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2]}})
+        write_json(
+            to / "models_info.json",
+            {
+                str(obj_id): {
+                    "diameter": frame.diameter_in_frame * factor,
+                    "min_x": lo[0],
+                    "min_y": lo[1],
+                    "min_z": lo[2],
+                    "size_x": hi[0] - lo[0],
+                    "size_y": hi[1] - lo[1],
+                    "size_z": hi[2] - lo[2],
+                }
+            },
+        )
         write_ply(to / "models" / f"obj_{obj_id:06d}.ply", P, cols)
     cams = {int(v.camera.camera_id): v.camera for v in views}
     if len(cams) == 1:
         cam = next(iter(cams.values()))
         fx, fy, cx, cy = pinhole_params(cam)
-        write_json(to / "camera.json", {"cx": cx, "cy": cy, "fx": fx, "fy": fy, "width": int(cam.width),
-                                        "height": int(cam.height)})
-    write_json(to / "export_info.json", {
-        "format": "bop", "units": units, "scale": frame.scale * factor,
-        "scale_definition": "export units per reconstruction unit: X_export = scale * R @ (X_model - centre)",
-        "obj_id": int(obj_id), "scene": f"{split}/{scene_id:06d}", "images": names,
-        "undistorted": sorted({v.name for v in views if has_distortion(v.camera)}),
-        "prompt_included": include_prompt, "frame": frame.to_json()})
+        write_json(
+            to / "camera.json",
+            {"cx": cx, "cy": cy, "fx": fx, "fy": fy, "width": int(cam.width), "height": int(cam.height)},
+        )
+    write_json(
+        to / "export_info.json",
+        {
+            "format": "bop",
+            "units": units,
+            "scale": frame.scale * factor,
+            "scale_definition": "export units per reconstruction unit: X_export = scale * R @ (X_model - centre)",
+            "obj_id": int(obj_id),
+            "scene": f"{split}/{scene_id:06d}",
+            "images": names,
+            "undistorted": sorted({v.name for v in views if has_distortion(v.camera)}),
+            "prompt_included": include_prompt,
+            "frame": frame.to_json(),
+        },
+    )
     return {"path": str(scene), "frames": len(views), "units": units}

@@ -10,6 +10,7 @@ Poses stay ``cam_from_world`` with OpenCV axes (COLMAP's convention).  With ``--
 ``Reconstruction.transform(Sim3d)``, so the exported world is ``X_frame`` of
 :class:`popesfm.export.frames.ExportFrame`.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -33,8 +34,9 @@ def transformed_model(src: Source, frame: ExportFrame):
     return rec
 
 
-def export_colmap(src: Source, frame: ExportFrame, to: Path, binary: bool = True, link_images: bool = False,
-                  with_images: bool = True) -> dict[str, Any]:
+def export_colmap(
+    src: Source, frame: ExportFrame, to: Path, binary: bool = True, link_images: bool = False, with_images: bool = True
+) -> dict[str, Any]:
     """Write ``to/sparse/0`` (binary or text) and ``to/images/``; returns a short summary."""
     rec = transformed_model(src, frame)
     sparse = to / "sparse" / "0"
@@ -49,8 +51,15 @@ def export_colmap(src: Source, frame: ExportFrame, to: Path, binary: bool = True
         for v in src.views:
             place_file(v.image_path, to / "images" / v.name, link_images)
             n_img += 1
-    write_json(to / "export_info.json", {"format": "colmap-bin" if binary else "colmap-text",
-                                         "sparse": "sparse/0", "images": "images" if with_images else None,
-                                         "registered_images": len(src.views), "points": rec.num_points3D(),
-                                         "frame": frame.to_json()})
+    write_json(
+        to / "export_info.json",
+        {
+            "format": "colmap-bin" if binary else "colmap-text",
+            "sparse": "sparse/0",
+            "images": "images" if with_images else None,
+            "registered_images": len(src.views),
+            "points": rec.num_points3D(),
+            "frame": frame.to_json(),
+        },
+    )
     return {"path": str(sparse), "images": n_img, "points": int(rec.num_points3D())}

@@ -5,6 +5,7 @@ Pose convention: :class:`RegisteredView` carries the model's ``cam_from_world`` 
 (the prompt camera's frame, see :mod:`popesfm.sfm.state`).  Exporters turn it into their own convention
 through an :class:`popesfm.export.frames.ExportFrame`.
 """
+
 from __future__ import annotations
 
 import logging
@@ -112,10 +113,18 @@ def load_source(out_dir: str | os.PathLike) -> Source:
         else:
             path = images_dir / image.name
         mask = layout.mask_path(image.name)
-        views.append(RegisteredView(name=image.name, image_id=int(image_id), camera=rec.cameras[image.camera_id],
-                                    R=np.array(M[:, :3], dtype=np.float64), t=np.array(M[:, 3], dtype=np.float64),
-                                    image_path=path, mask_path=mask if mask.is_file() else None,
-                                    is_prompt=is_prompt))
+        views.append(
+            RegisteredView(
+                name=image.name,
+                image_id=int(image_id),
+                camera=rec.cameras[image.camera_id],
+                R=np.array(M[:, :3], dtype=np.float64),
+                t=np.array(M[:, 3], dtype=np.float64),
+                image_path=path,
+                mask_path=mask if mask.is_file() else None,
+                is_prompt=is_prompt,
+            )
+        )
     if not views:
         raise ExportError(f"{out_dir}: the model is empty (no registered image); nothing to export")
     views.sort(key=lambda v: (v.is_prompt is False, v.name))  # prompt first, then by name
@@ -125,8 +134,7 @@ def load_source(out_dir: str | os.PathLike) -> Source:
         cols = np.array([rec.points3D[i].color for i in ids], dtype=np.uint8).reshape(-1, 3)
     else:
         pts, cols = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
-    return Source(out_dir=out_dir, rec=rec, report=report, views=views, points=pts, colors=cols,
-                  point_ids=ids)
+    return Source(out_dir=out_dir, rec=rec, report=report, views=views, points=pts, colors=cols, point_ids=ids)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -138,8 +146,10 @@ def check_images(views: list[RegisteredView]) -> None:
     if missing:
         first = missing[0].image_path
         more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
-        raise MissingImagesError(f"missing input image {first}{more} (images_dir in report.json: "
-                                 f"{first.parent}); move the images back or fix report.json")
+        raise MissingImagesError(
+            f"missing input image {first}{more} (images_dir in report.json: "
+            f"{first.parent}); move the images back or fix report.json"
+        )
 
 
 def image_size(path: Path) -> tuple[int, int]:
@@ -155,8 +165,9 @@ def check_image_sizes(views: list[RegisteredView]) -> None:
     for v in views:
         w, h = image_size(v.image_path)
         if (w, h) != (int(v.camera.width), int(v.camera.height)):
-            raise ExportError(f"{v.image_path} is {w}x{h} but its camera in the model is "
-                              f"{v.camera.width}x{v.camera.height}")
+            raise ExportError(
+                f"{v.image_path} is {w}x{h} but its camera in the model is {v.camera.width}x{v.camera.height}"
+            )
 
 
 def place_file(src: Path, dst: Path, link: bool) -> None:
@@ -213,8 +224,12 @@ def write_json(path: Path, obj: Any) -> None:
 # ---------------------------------------------------------------------------------------------------
 def pinhole_params(camera: Any) -> tuple[float, float, float, float]:
     """(fx, fy, cx, cy) of a pycolmap camera (COLMAP pixel convention: pixel centres at +0.5)."""
-    return (float(camera.focal_length_x), float(camera.focal_length_y),
-            float(camera.principal_point_x), float(camera.principal_point_y))
+    return (
+        float(camera.focal_length_x),
+        float(camera.focal_length_y),
+        float(camera.principal_point_x),
+        float(camera.principal_point_y),
+    )
 
 
 def pinhole_K(camera: Any) -> np.ndarray:
@@ -252,5 +267,11 @@ def undistort_maps(camera: Any) -> tuple[np.ndarray, np.ndarray]:
 def undistort(image: np.ndarray, maps: tuple[np.ndarray, np.ndarray], nearest: bool = False) -> np.ndarray:
     import cv2
 
-    return cv2.remap(image, maps[0], maps[1], cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return cv2.remap(
+        image,
+        maps[0],
+        maps[1],
+        cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )

@@ -28,6 +28,7 @@ reconstruction's world (the prompt camera's frame, model units) to the exported 
 Poses: :meth:`ExportFrame.pose` maps a model ``cam_from_world`` ``(R, t)`` to ``cam_from_frame``
 ``(R R_f^T, scale * (R centre + t))`` -- camera axes unchanged (OpenCV), translation in frame units.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -83,12 +84,18 @@ class ExportFrame:
         return float(self.diameter * self.scale)
 
     def to_json(self) -> dict[str, Any]:
-        return {"name": self.name, "units": self.units, "scale": float(self.scale),
-                "R": self.R.tolist(), "centre": self.centre.tolist(),
-                "diameter_model_units": float(self.diameter), "diameter": self.diameter_in_frame,
-                "num_points": int(self.num_points),
-                "definition": "X_frame = scale * R @ (X_world - centre); world = the reconstruction's "
-                              "(prompt camera) frame in model units"}
+        return {
+            "name": self.name,
+            "units": self.units,
+            "scale": float(self.scale),
+            "R": self.R.tolist(),
+            "centre": self.centre.tolist(),
+            "diameter_model_units": float(self.diameter),
+            "diameter": self.diameter_in_frame,
+            "num_points": int(self.num_points),
+            "definition": "X_frame = scale * R @ (X_world - centre); world = the reconstruction's "
+            "(prompt camera) frame in model units",
+        }
 
 
 def inlier_mask(points: np.ndarray, nb_neighbors: int = 20, std_ratio: float = 2.0) -> np.ndarray:
@@ -127,7 +134,7 @@ def diameter(points: np.ndarray) -> float:
         cand = cand[np.linspace(0, len(cand) - 1, 4000).astype(int)]
     best = 0.0
     for i in range(0, len(cand), 512):
-        d = np.linalg.norm(cand[i:i + 512, None, :] - cand[None, :, :], axis=-1)
+        d = np.linalg.norm(cand[i : i + 512, None, :] - cand[None, :, :], axis=-1)
         best = max(best, float(d.max()))
     return best
 
@@ -150,7 +157,7 @@ def canonical_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Y = Y - med
     scale = float(np.sqrt(max(w.max(), 1e-300)))
     for k in range(2):
-        m3 = float(np.mean(Y[:, k] ** 3)) / scale ** 3
+        m3 = float(np.mean(Y[:, k] ** 3)) / scale**3
         e = axes[k]
         s = np.sign(m3) if abs(m3) > 1e-9 else np.sign(e[np.argmax(np.abs(e))])
         axes[k] = s * e
@@ -158,8 +165,13 @@ def canonical_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return axes, origin
 
 
-def make_frame(points: np.ndarray, frame: str = "prompt", object_size: float | None = None,
-               nb_neighbors: int = 20, std_ratio: float = 2.0) -> ExportFrame:
+def make_frame(
+    points: np.ndarray,
+    frame: str = "prompt",
+    object_size: float | None = None,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> ExportFrame:
     """Build the :class:`ExportFrame` for ``frame`` ("prompt" | "canonical") from the model's points.
 
     ``points``: (N, 3) object points in the model world.  ``object_size``: the object's diameter in

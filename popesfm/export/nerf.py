@@ -36,6 +36,7 @@ instant-ngp (``transforms.json`` as ``scripts/colmap2nerf.py`` writes it)
     ``alpha_masks=True`` the images are written as RGBA PNGs whose alpha is the object mask (instant-ngp
     then trains the background as transparent).
 """
+
 from __future__ import annotations
 
 import math
@@ -45,8 +46,19 @@ from typing import Any
 import numpy as np
 
 from ..io import write_ply
-from .common import (ExportError, RegisteredView, Source, check_image_sizes, check_images, place_file, read_mask,
-                     read_rgb, write_json, write_mask_png, write_png)
+from .common import (
+    ExportError,
+    RegisteredView,
+    Source,
+    check_image_sizes,
+    check_images,
+    place_file,
+    read_mask,
+    read_rgb,
+    write_json,
+    write_mask_png,
+    write_png,
+)
 from .frames import ExportFrame, inlier_mask
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -122,8 +134,17 @@ def _ngp_camera(cam: Any) -> dict[str, Any]:
     m = cam.model_name
     p = [float(x) for x in cam.params]
     w, h = int(cam.width), int(cam.height)
-    c: dict[str, Any] = {"w": w, "h": h, "k1": 0.0, "k2": 0.0, "k3": 0.0, "k4": 0.0, "p1": 0.0, "p2": 0.0,
-                         "is_fisheye": False}
+    c: dict[str, Any] = {
+        "w": w,
+        "h": h,
+        "k1": 0.0,
+        "k2": 0.0,
+        "k3": 0.0,
+        "k4": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
+        "is_fisheye": False,
+    }
     if m == "SIMPLE_PINHOLE":
         c.update(fl_x=p[0], fl_y=p[0], cx=p[1], cy=p[2])
     elif m == "PINHOLE":
@@ -147,8 +168,23 @@ def _ngp_camera(cam: Any) -> dict[str, Any]:
     return c
 
 
-_NGP_KEYS = ("camera_angle_x", "camera_angle_y", "fl_x", "fl_y", "k1", "k2", "k3", "k4", "p1", "p2",
-             "is_fisheye", "cx", "cy", "w", "h")
+_NGP_KEYS = (
+    "camera_angle_x",
+    "camera_angle_y",
+    "fl_x",
+    "fl_y",
+    "k1",
+    "k2",
+    "k3",
+    "k4",
+    "p1",
+    "p2",
+    "is_fisheye",
+    "cx",
+    "cy",
+    "w",
+    "h",
+)
 
 
 def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -169,7 +205,7 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return 2.0 * np.outer(axis, axis) - np.eye(3)
     s = np.linalg.norm(v)
     K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-    return np.eye(3) + K + K @ K * ((1 - c) / (s ** 2 + 1e-10))
+    return np.eye(3) + K + K @ K * ((1 - c) / (s**2 + 1e-10))
 
 
 def _closest_point_2_lines(oa, da, ob, db) -> tuple[np.ndarray, float]:
@@ -238,14 +274,17 @@ def _write_masks(views: list[RegisteredView], to: Path, required: bool) -> bool:
     missing = [v.name for v in views if v.mask_path is None]
     if missing:
         if required:
-            raise ExportError(f"no object mask for {missing[0]} (expected in OUT/masks/)"
-                              + (f" and {len(missing) - 1} more" if len(missing) > 1 else ""))
+            raise ExportError(
+                f"no object mask for {missing[0]} (expected in OUT/masks/)"
+                + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
+            )
         return False
     for v in views:
         m = read_mask(v.mask_path)
         if m.shape != (int(v.camera.height), int(v.camera.width)):
-            raise ExportError(f"mask {v.mask_path} is {m.shape[1]}x{m.shape[0]}, its image is "
-                              f"{v.camera.width}x{v.camera.height}")
+            raise ExportError(
+                f"mask {v.mask_path} is {m.shape[1]}x{m.shape[0]}, its image is {v.camera.width}x{v.camera.height}"
+            )
         write_mask_png(to / "masks" / _mask_name(v.name), m)
     return True
 
@@ -265,9 +304,17 @@ def _intrinsics_layout(views: list[RegisteredView], cam_fn) -> tuple[dict[str, A
 # ---------------------------------------------------------------------------------------------------
 # nerfstudio
 # ---------------------------------------------------------------------------------------------------
-def export_nerfstudio(src: Source, frame: ExportFrame, to: Path, link_images: bool = False,
-                      include_prompt: bool = False, keep_coords: bool = False, masks: bool = True,
-                      nb_neighbors: int = 20, std_ratio: float = 2.0) -> dict[str, Any]:
+def export_nerfstudio(
+    src: Source,
+    frame: ExportFrame,
+    to: Path,
+    link_images: bool = False,
+    include_prompt: bool = False,
+    keep_coords: bool = False,
+    masks: bool = True,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> dict[str, Any]:
     """Write ``to/transforms.json``, ``to/images/``, ``to/masks/``, ``to/sparse_pc.ply`` for nerfstudio."""
     views = _prepare(src, include_prompt)
     A = np.eye(4)
@@ -280,8 +327,11 @@ def export_nerfstudio(src: Source, frame: ExportFrame, to: Path, link_images: bo
         Rf, tf = frame.pose(v.R, v.t)
         T = A @ c2w_opengl(Rf, tf)
         place_file(v.image_path, to / "images" / v.name, link_images)
-        f: dict[str, Any] = {"file_path": f"images/{v.name}", "transform_matrix": T.tolist(),
-                             "colmap_im_id": v.image_id}
+        f: dict[str, Any] = {
+            "file_path": f"images/{v.name}",
+            "transform_matrix": T.tolist(),
+            "colmap_im_id": v.image_id,
+        }
         if have_masks:
             f["mask_path"] = f"masks/{_mask_name(v.name)}"
         if per_cam:
@@ -295,15 +345,18 @@ def export_nerfstudio(src: Source, frame: ExportFrame, to: Path, link_images: bo
     pts_saved = pts[keep] @ A[:3, :3].T + A[:3, 3]
     write_ply(to / "sparse_pc.ply", pts_saved, src.colors[keep])
     out["ply_file_path"] = "sparse_pc.ply"
-    out["popesfm"] = {"frame": frame.to_json(), "keep_coords": keep_coords, "masks": have_masks,
-                      "prompt_included": include_prompt}
+    out["popesfm"] = {
+        "frame": frame.to_json(),
+        "keep_coords": keep_coords,
+        "masks": have_masks,
+        "prompt_included": include_prompt,
+    }
     write_json(to / "transforms.json", out)
     if not have_masks and masks:
         from .common import log
 
         log.warning("nerfstudio export: some views have no object mask; transforms.json has no mask_path")
-    return {"path": str(to / "transforms.json"), "frames": len(frames), "masks": have_masks,
-            "points": int(keep.sum())}
+    return {"path": str(to / "transforms.json"), "frames": len(frames), "masks": have_masks, "points": int(keep.sum())}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -319,9 +372,16 @@ def sharpness(path: Path) -> float:
     return float(cv2.Laplacian(img, cv2.CV_64F).var())
 
 
-def export_instant_ngp(src: Source, frame: ExportFrame, to: Path, link_images: bool = False,
-                       include_prompt: bool = False, keep_coords: bool = False, aabb_scale: int = 32,
-                       alpha_masks: bool = False) -> dict[str, Any]:
+def export_instant_ngp(
+    src: Source,
+    frame: ExportFrame,
+    to: Path,
+    link_images: bool = False,
+    include_prompt: bool = False,
+    keep_coords: bool = False,
+    aabb_scale: int = 32,
+    alpha_masks: bool = False,
+) -> dict[str, Any]:
     """Write ``to/transforms.json`` and ``to/images/`` as instant-ngp's colmap2nerf would."""
     if aabb_scale not in (1, 2, 4, 8, 16, 32, 64, 128):
         raise ExportError(f"aabb_scale must be a power of two from 1 to 128 (got {aabb_scale})")
@@ -351,17 +411,28 @@ def export_instant_ngp(src: Source, frame: ExportFrame, to: Path, link_images: b
         else:
             rel = f"images/{v.name}"
             place_file(v.image_path, to / rel, link_images)
-        f: dict[str, Any] = {"file_path": f"./{rel}", "sharpness": sharpness(v.image_path),
-                             "transform_matrix": Tn.tolist()}
+        f: dict[str, Any] = {
+            "file_path": f"./{rel}",
+            "sharpness": sharpness(v.image_path),
+            "transform_matrix": Tn.tolist(),
+        }
         if per_cam:
             f.update(per_cam[int(v.camera.camera_id)])
         frames.append(f)
     out: dict[str, Any] = {k: top[k] for k in _NGP_KEYS if k in top}
     out["aabb_scale"] = int(aabb_scale)
     out["frames"] = frames
-    out["popesfm"] = {"frame": frame.to_json(), "keep_coords": keep_coords, "alpha_masks": alpha_masks,
-                      "prompt_included": include_prompt,
-                      "ngp_transform": {"scale": scale, "R": Rw.tolist(), "offset": offset.tolist(),
-                                        "definition": "X_ngp = scale * (R @ X_frame - offset)"}}
+    out["popesfm"] = {
+        "frame": frame.to_json(),
+        "keep_coords": keep_coords,
+        "alpha_masks": alpha_masks,
+        "prompt_included": include_prompt,
+        "ngp_transform": {
+            "scale": scale,
+            "R": Rw.tolist(),
+            "offset": offset.tolist(),
+            "definition": "X_ngp = scale * (R @ X_frame - offset)",
+        },
+    }
     write_json(to / "transforms.json", out)
     return {"path": str(to / "transforms.json"), "frames": len(frames), "scale": scale}

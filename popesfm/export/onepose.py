@@ -4,6 +4,7 @@ Layout, units, image ids and undistortion are documented in :mod:`popesfm.export
 Poses in ``poses_ba/I.txt`` are 4x4 object-to-camera ``[R | t]`` (``X_cam = R X_obj + t``, OpenCV axes),
 the object frame being the export frame.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -12,15 +13,30 @@ from typing import Any
 import numpy as np
 
 from .bop import _cleaned, _ImageWriter, _units, box_corners, image_ids
-from .common import (ExportError, Source, check_image_sizes, check_images, has_distortion, pinhole_K,
-                     pinhole_params, write_json)
+from .common import (
+    ExportError,
+    Source,
+    check_image_sizes,
+    check_images,
+    has_distortion,
+    pinhole_K,
+    pinhole_params,
+    write_json,
+)
 from .frames import ExportFrame
 
 __all__ = ["export_onepose", "box_corners", "image_ids"]
 
 
-def export_onepose(src: Source, frame: ExportFrame, to: Path, seq: str = "popesfm-1",
-                   include_prompt: bool = False, nb_neighbors: int = 20, std_ratio: float = 2.0) -> dict[str, Any]:
+def export_onepose(
+    src: Source,
+    frame: ExportFrame,
+    to: Path,
+    seq: str = "popesfm-1",
+    include_prompt: bool = False,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+) -> dict[str, Any]:
     """Write a one-sequence OnePose object folder under ``to`` (layout in the module docstring)."""
     views = src.select(include_prompt)
     check_images(views)
@@ -50,10 +66,18 @@ def export_onepose(src: Source, frame: ExportFrame, to: Path, seq: str = "popesf
         names[str(i)] = v.name
     fx, fy, cx, cy = pinhole_params(views[0].camera)
     (root / "intrinsics.txt").write_text(f"fx: {fx}\nfy: {fy}\ncx: {cx}\ncy: {cy}")
-    write_json(to / "export_info.json", {
-        "format": "onepose", "units": units, "scale": frame.scale * factor,
-        "scale_definition": "export units per reconstruction unit: X_export = scale * R @ (X_model - centre)",
-        "sequence": seq,
-        "images": names, "undistorted": sorted({v.name for v in views if has_distortion(v.camera)}),
-        "prompt_included": include_prompt, "frame": frame.to_json()})
+    write_json(
+        to / "export_info.json",
+        {
+            "format": "onepose",
+            "units": units,
+            "scale": frame.scale * factor,
+            "scale_definition": "export units per reconstruction unit: X_export = scale * R @ (X_model - centre)",
+            "sequence": seq,
+            "images": names,
+            "undistorted": sorted({v.name for v in views if has_distortion(v.camera)}),
+            "prompt_included": include_prompt,
+            "frame": frame.to_json(),
+        },
+    )
     return {"path": str(root), "frames": len(views), "units": units}

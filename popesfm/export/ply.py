@@ -8,6 +8,7 @@ Steps: the model's 3D points (with their colours) are put in the export frame, c
 open3d is imported lazily (:func:`popesfm.io.import_open3d`); when it cannot be imported (typically the
 system library libusb-1.0 is missing) the export fails with a one-line :class:`ExportError` naming the fix.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -20,8 +21,13 @@ from .common import ExportError, Source, write_json
 from .frames import ExportFrame
 
 
-def clean_cloud(points: np.ndarray, colors: np.ndarray, nb_neighbors: int = 20, std_ratio: float = 2.0,
-                voxel_size: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def clean_cloud(
+    points: np.ndarray,
+    colors: np.ndarray,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+    voxel_size: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """Statistical outlier removal then optional voxel downsampling, with open3d.
 
     Returns ``(points (M, 3) float64, colors (M, 3) uint8)``.  With fewer than ``nb_neighbors + 1``
@@ -43,8 +49,15 @@ def clean_cloud(points: np.ndarray, colors: np.ndarray, nb_neighbors: int = 20, 
     return np.asarray(pc.points, dtype=np.float64), out_c
 
 
-def export_ply(src: Source, frame: ExportFrame, to: Path, voxel_size: float | None = None,
-               nb_neighbors: int = 20, std_ratio: float = 2.0, filename: str = "points.ply") -> dict[str, Any]:
+def export_ply(
+    src: Source,
+    frame: ExportFrame,
+    to: Path,
+    voxel_size: float | None = None,
+    nb_neighbors: int = 20,
+    std_ratio: float = 2.0,
+    filename: str = "points.ply",
+) -> dict[str, Any]:
     """Write ``to/points.ply`` (cleaned, coloured object cloud in ``frame``) and ``to/export_info.json``."""
     if len(src.points) == 0:
         raise ExportError(f"{src.out_dir}: the model has no 3D points; nothing to write to a PLY")
@@ -55,8 +68,14 @@ def export_ply(src: Source, frame: ExportFrame, to: Path, voxel_size: float | No
         write_ply(path, pts, cols)
     except OSError as e:  # e.g. "open3d could not write TO/points.ply"
         raise ExportError(str(e)) from None
-    info = {"format": "ply", "file": filename, "points_in": int(len(src.points)), "points_out": int(len(pts)),
-            "statistical_outlier_removal": {"nb_neighbors": nb_neighbors, "std_ratio": std_ratio},
-            "voxel_size": voxel_size, "frame": frame.to_json()}
+    info = {
+        "format": "ply",
+        "file": filename,
+        "points_in": int(len(src.points)),
+        "points_out": int(len(pts)),
+        "statistical_outlier_removal": {"nb_neighbors": nb_neighbors, "std_ratio": std_ratio},
+        "voxel_size": voxel_size,
+        "frame": frame.to_json(),
+    }
     write_json(to / "export_info.json", info)
     return {"path": str(path), "points": int(len(pts))}

@@ -45,6 +45,7 @@ The *constant* images are ``fixed_image_ids`` plus, in local BA, every registere
 Constant poses / points are GTSAM variables under a tight prior (sigma 1e-7 relative to the scene size) and
 are never written back, so they stay bit-identical in the reconstruction.
 """
+
 from __future__ import annotations
 
 import time
@@ -103,13 +104,30 @@ class BundleConfig:
         """Raise ValueError (one line) for a value GTSAM cannot use."""
         from ..config import check_fields
 
-        check_fields(self, {"sigma_px": (1e-9, None), "huber_px": (1e-9, None), "max_iterations": (1, None),
-                            "relative_error_tol": (0.0, None), "absolute_error_tol": (0.0, None),
-                            "lambda_initial": (0.0, None), "lambda_factor": (1.0, None), "min_track_length": (2, None),
-                            "gauge_sigma": (1e-15, None)},
-                     {"ordering": ("COLAMD", "METIS", "SCHUR"),
-                      "linear_solver": ("MULTIFRONTAL_CHOLESKY", "MULTIFRONTAL_QR", "SEQUENTIAL_CHOLESKY",
-                                        "SEQUENTIAL_QR", "CHOLMOD")})
+        check_fields(
+            self,
+            {
+                "sigma_px": (1e-9, None),
+                "huber_px": (1e-9, None),
+                "max_iterations": (1, None),
+                "relative_error_tol": (0.0, None),
+                "absolute_error_tol": (0.0, None),
+                "lambda_initial": (0.0, None),
+                "lambda_factor": (1.0, None),
+                "min_track_length": (2, None),
+                "gauge_sigma": (1e-15, None),
+            },
+            {
+                "ordering": ("COLAMD", "METIS", "SCHUR"),
+                "linear_solver": (
+                    "MULTIFRONTAL_CHOLESKY",
+                    "MULTIFRONTAL_QR",
+                    "SEQUENTIAL_CHOLESKY",
+                    "SEQUENTIAL_QR",
+                    "CHOLMOD",
+                ),
+            },
+        )
 
 
 @dataclass
@@ -244,7 +262,9 @@ def _params_from_calibration(camera: pycolmap.Camera, cal) -> np.ndarray:
 # ------------------------------------------------------------------------------------------- selection
 
 
-def covisible_images(rec: pycolmap.Reconstruction, image_id: int, max_images: int = 10, min_shared: int = 1) -> list[int]:
+def covisible_images(
+    rec: pycolmap.Reconstruction, image_id: int, max_images: int = 10, min_shared: int = 1
+) -> list[int]:
     """Registered images sharing >= ``min_shared`` 3-D points with ``image_id``, most shared first (at most
     ``max_images``; ties broken by image id).  The usual neighbourhood of a local bundle adjustment."""
     counts: Counter[int] = Counter()
@@ -361,10 +381,20 @@ def bundle_adjust(
 
     def _report(**kw) -> BundleReport:
         base: dict[str, Any] = dict(
-            initial_rmse=rmse0, final_rmse=rmse0, initial_median=med0, final_median=med0, iterations=0,
-            seconds=time.perf_counter() - t0, num_residuals=int(use.sum()), num_images=len(var_imgs),
-            num_constant_images=len(const_imgs), num_points=len(var_pts),
-            num_constant_points=len(const_pts), num_skipped=num_skipped, notes=notes)
+            initial_rmse=rmse0,
+            final_rmse=rmse0,
+            initial_median=med0,
+            final_median=med0,
+            iterations=0,
+            seconds=time.perf_counter() - t0,
+            num_residuals=int(use.sum()),
+            num_images=len(var_imgs),
+            num_constant_images=len(const_imgs),
+            num_points=len(var_pts),
+            num_constant_points=len(const_pts),
+            num_skipped=num_skipped,
+            notes=notes,
+        )
         base.update(kw)
         return BundleReport(**base)
 
@@ -418,7 +448,9 @@ def bundle_adjust(
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     base_noise = gtsam.noiseModel.Isotropic.Sigma(2, cfg.sigma_px)
-    noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px / cfg.sigma_px), base_noise)
+    noise = gtsam.noiseModel.Robust.Create(
+        gtsam.noiseModel.mEstimator.Huber.Create(cfg.huber_px / cfg.sigma_px), base_noise
+    )
 
     for iid in sorted(problem_imgs):
         values.insert(xkey(iid), pose3_from_rigid3d(rec.image(iid).cam_from_world()))
@@ -503,5 +535,12 @@ def bundle_adjust(
 
     err1, _ = observation_errors(rec, obs)
     rmse1, med1 = _rmse_median(err1[use])
-    return _report(final_rmse=rmse1, final_median=med1, iterations=iterations, seconds=time.perf_counter() - t0,
-                   initial_cost=initial_cost, final_cost=final_cost, gauge=gauge)
+    return _report(
+        final_rmse=rmse1,
+        final_median=med1,
+        iterations=iterations,
+        seconds=time.perf_counter() - t0,
+        initial_cost=initial_cost,
+        final_cost=final_cost,
+        gauge=gauge,
+    )

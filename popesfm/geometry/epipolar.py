@@ -10,6 +10,7 @@ The Sampson distance is the first-order approximation of the distance of a match
 geometry (what COLMAP's and OpenCV's RANSAC score): :func:`sampson_distance` in normalised coordinates,
 :func:`sampson_error` in pixels (scaled by the mean focal length).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -75,8 +76,9 @@ def sampson_distance(E: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarra
     return np.abs(sampson_residual(E, x0, x1))
 
 
-def sampson_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                  R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def sampson_error(
+    kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> np.ndarray:
     """Sampson distance (pixels, scaled by the mean focal length) of each correspondence to the epipolar
     geometry of ``X_1 = R X_0 + t``; for ``t = 0`` the one-sided reprojection error of the rotation model."""
     kpts0 = np.asarray(kpts0, np.float64)
@@ -88,8 +90,9 @@ def sampson_error(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
     return sampson_distance(essential_from_pose(R, t), x0, x1) * mean_focal(K0, K1)
 
 
-def rotation_transfer_error(R: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray,
-                            K1: np.ndarray) -> np.ndarray:
+def rotation_transfer_error(
+    R: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray
+) -> np.ndarray:
     """Reprojection error (pixels in image 1) of the rotation-only model ``x_1 ~ K_1 R K_0^-1 x_0``
     (inf for a ray that turns behind camera 1)."""
     b0 = bearings(kpts0, K0)
@@ -101,8 +104,9 @@ def rotation_transfer_error(R: np.ndarray, kpts0: np.ndarray, kpts1: np.ndarray,
     return err
 
 
-def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def triangulate(
+    kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Linear (DLT) triangulation for the pose ``X_1 = R X_0 + t``.
 
     Returns ``(X0, tri_angle_deg, valid)``: points in camera-0 coordinates (N, 3), the triangulation angle
@@ -118,10 +122,15 @@ def triangulate(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.nda
     P1 = np.c_[R, np.asarray(t, np.float64).reshape(3)]
     x0 = normalized_points(kpts0, K0)
     x1 = normalized_points(kpts1, K1)
-    A = np.stack([
-        x0[:, 0:1] * P0[2] - P0[0], x0[:, 1:2] * P0[2] - P0[1],
-        x1[:, 0:1] * P1[2] - P1[0], x1[:, 1:2] * P1[2] - P1[1],
-    ], axis=1)  # (N, 4, 4)
+    A = np.stack(
+        [
+            x0[:, 0:1] * P0[2] - P0[0],
+            x0[:, 1:2] * P0[2] - P0[1],
+            x1[:, 0:1] * P1[2] - P1[0],
+            x1[:, 1:2] * P1[2] - P1[1],
+        ],
+        axis=1,
+    )  # (N, 4, 4)
     finite = np.all(np.isfinite(A), axis=(1, 2))
     Xh = np.zeros((n, 4))
     if finite.any():

@@ -9,6 +9,7 @@ errors are Euclidean distances in pixels between an observation and the projecti
 * :func:`observation_errors` — reprojection error and depth of each of them (used by
   :mod:`popesfm.geometry.bundle` for its report and to leave out points behind a camera).
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable

@@ -4,6 +4,7 @@ Pose convention: ``R`` maps camera-0 coordinates to camera-1 coordinates (``X_1 
 pixels and ``K`` in the COLMAP convention.  Used by :func:`popesfm.geometry.twoview.relative_pose` next to
 the essential matrix, for nearly pure rotations (COLMAP's panoramic case).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -41,9 +42,15 @@ def _align(b0: np.ndarray, b1: np.ndarray) -> np.ndarray:
         return Rotation.align_vectors(b1, b0)[0].as_matrix()
 
 
-def fit_rotation_model(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                       max_error_px: float, min_iters: int = 200, seed: int = 0
-                       ) -> tuple[np.ndarray, np.ndarray] | None:
+def fit_rotation_model(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    max_error_px: float,
+    min_iters: int = 200,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray] | None:
     """``(R, inlier_mask)`` of the rotation-only model, or None: 2-point RANSAC (between 200 and 2,000
     seeded hypotheses, at least ``min_iters``), then a local optimisation that refits R on the inliers until
     the set is stable.  Inliers have a transfer error (pixels in image 1) <= ``max_error_px``."""

@@ -1,5 +1,6 @@
 """Rotation helpers: the one home of rotation angles (through scipy, whose conversion is numerically stable
 near 0 and 180 degrees, unlike ``arccos((trace - 1) / 2)``)."""
+
 from __future__ import annotations
 
 import numpy as np

@@ -22,6 +22,7 @@ A pair whose evidence is weak is returned with ``status="failed"`` and a reason 
 inliers, too low an inlier ratio, a rotation that changes when some matches are left out (``bootstrap``),
 an ill-conditioned rotation) instead of a wrong pose.
 """
+
 from __future__ import annotations
 
 import math
@@ -55,7 +56,9 @@ __all__ = [
 class TwoViewConfig:
     """Constants of :func:`relative_pose` (all overridable with ``--set twoview.KEY=VALUE``)."""
 
-    estimator: str = "magsac"  # essential-matrix estimator: "magsac" (OpenCV USAC MAGSAC++) | "ransac" | "pycolmap" (LO-RANSAC)
+    estimator: str = (
+        "magsac"  # essential-matrix estimator: "magsac" (OpenCV USAC MAGSAC++) | "ransac" | "pycolmap" (LO-RANSAC)
+    )
     max_error_px: float = 2.0  # inlier threshold (pixels; Sampson / reprojection error)
     confidence: float = 0.9999
     max_iters: int = 10000
@@ -81,12 +84,26 @@ class TwoViewConfig:
         """Raise ValueError (one line) for a value the estimators cannot use."""
         from ..config import check_fields
 
-        check_fields(self, {"max_error_px": (1e-9, None), "confidence": (0.0, 1.0), "max_iters": (1, None),
-                            "min_iters": (0, None), "min_tri_angle_deg": (0.0, 180.0), "max_rot_inlier_ratio": (0.0, None),
-                            "max_h_inlier_ratio": (0.0, None), "min_matches": (0, None), "min_inliers": (0, None),
-                            "min_inlier_ratio": (0.0, 1.0), "max_rot_sigma_deg": (0.0, None), "bootstrap": (0, None),
-                            "bootstrap_fraction": (1e-3, 1.0), "max_rot_spread_deg": (0.0, math.inf)},
-                     {"estimator": ("magsac", "ransac", "pycolmap")})
+        check_fields(
+            self,
+            {
+                "max_error_px": (1e-9, None),
+                "confidence": (0.0, 1.0),
+                "max_iters": (1, None),
+                "min_iters": (0, None),
+                "min_tri_angle_deg": (0.0, 180.0),
+                "max_rot_inlier_ratio": (0.0, None),
+                "max_h_inlier_ratio": (0.0, None),
+                "min_matches": (0, None),
+                "min_inliers": (0, None),
+                "min_inlier_ratio": (0.0, 1.0),
+                "max_rot_sigma_deg": (0.0, None),
+                "bootstrap": (0, None),
+                "bootstrap_fraction": (1e-3, 1.0),
+                "max_rot_spread_deg": (0.0, math.inf),
+            },
+            {"estimator": ("magsac", "ransac", "pycolmap")},
+        )
 
 
 @dataclass
@@ -122,21 +139,24 @@ class TwoViewResult:
 
     def to_json(self) -> dict[str, Any]:
         return {
-            "status": self.status, "reason": self.reason, "model": self.model,
+            "status": self.status,
+            "reason": self.reason,
+            "model": self.model,
             "R": None if self.R is None else np.asarray(self.R).tolist(),
             "t": None if self.t is None else np.asarray(self.t).tolist(),
-            "num_matches": self.num_matches, "num_inliers": self.num_inliers,
+            "num_matches": self.num_matches,
+            "num_inliers": self.num_inliers,
             "tri_angle_deg": round(float(self.tri_angle_deg), 3),
             "rot_sigma_deg": None if not np.isfinite(self.rot_sigma_deg) else round(float(self.rot_sigma_deg), 3),
             "rot_spread_deg": None if self.rot_spread_deg is None else round(float(self.rot_spread_deg), 3),
-            "support": dict(self.support), "seconds": round(self.seconds, 4),
+            "support": dict(self.support),
+            "seconds": round(self.seconds, 4),
         }
 
 
 # ---------------------------------------------------------------------------------------------------
 # small helpers
 # ---------------------------------------------------------------------------------------------------
-
 
 
 def _camera(K: np.ndarray, size: tuple[int, int] | None):
@@ -152,12 +172,18 @@ def _camera(K: np.ndarray, size: tuple[int, int] | None):
 # models
 # ---------------------------------------------------------------------------------------------------
 
+
 def _ransac_options(cfg: TwoViewConfig, max_error: float):
     import pycolmap
 
     return pycolmap.RANSACOptions(
-        max_error=float(max_error), confidence=float(cfg.confidence), min_inlier_ratio=0.01,
-        min_num_trials=int(cfg.min_iters), max_num_trials=int(cfg.max_iters), random_seed=int(cfg.seed))
+        max_error=float(max_error),
+        confidence=float(cfg.confidence),
+        min_inlier_ratio=0.01,
+        min_num_trials=int(cfg.min_iters),
+        max_num_trials=int(cfg.max_iters),
+        random_seed=int(cfg.seed),
+    )
 
 
 def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -179,8 +205,15 @@ def _essential(kpts0, kpts1, K0, K1, cfg: TwoViewConfig, sizes) -> tuple[np.ndar
         n1 = normalized_points(kpts1, K1)
         method = cv2.USAC_MAGSAC if cfg.estimator == "magsac" else cv2.RANSAC
         cv2.setRNGSeed(int(cfg.seed))
-        E, m_cv = cv2.findEssentialMat(n0, n1, np.eye(3), method=method, prob=float(cfg.confidence),
-                                       threshold=float(cfg.max_error_px) / f, maxIters=int(cfg.max_iters))
+        E, m_cv = cv2.findEssentialMat(
+            n0,
+            n1,
+            np.eye(3),
+            method=method,
+            prob=float(cfg.confidence),
+            threshold=float(cfg.max_error_px) / f,
+            maxIters=int(cfg.max_iters),
+        )
         if E is None or m_cv is None:
             return None
         E = E[:3]
@@ -225,7 +258,8 @@ def _homography_pose(kpts0, kpts1, K0, K1, cfg: TwoViewConfig) -> tuple[np.ndarr
         return None
     try:
         dec = pycolmap.pose_from_homography_matrix(
-            np.asarray(res["H"], np.float64), K0, K1, bearings(kpts0[hmask], K0), bearings(kpts1[hmask], K1))
+            np.asarray(res["H"], np.float64), K0, K1, bearings(kpts0[hmask], K0), bearings(kpts1[hmask], K1)
+        )
     except Exception:  # pragma: no cover
         return None
     pose = dec.get("cam2_from_cam1") if isinstance(dec, dict) else None
@@ -289,7 +323,7 @@ def _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, max_error_px: float) -> fl
         d[j] = eps
         J[:, j] = (resid(d) - resid(-d)) / (2 * eps)
     dof = max(len(r0) - k, 1)
-    sigma2 = max(float(np.sum(r0 ** 2) / dof), 0.25)
+    sigma2 = max(float(np.sum(r0**2) / dof), 0.25)
     try:
         cov = np.linalg.inv(J.T @ J) * sigma2
     except np.linalg.LinAlgError:
@@ -304,6 +338,7 @@ def _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, max_error_px: float) -> fl
 # entry point
 # ---------------------------------------------------------------------------------------------------
 
+
 def _guard(fn):
     """Run one model fit; numerical breakdowns on degenerate input (NaN, SVD failure) mean "no model"."""
     try:
@@ -313,9 +348,14 @@ def _guard(fn):
         return None
 
 
-def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.ndarray,
-                  config: TwoViewConfig | None = None,
-                  image_sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None)) -> TwoViewResult:
+def relative_pose(
+    kpts0: np.ndarray,
+    kpts1: np.ndarray,
+    K0: np.ndarray,
+    K1: np.ndarray,
+    config: TwoViewConfig | None = None,
+    image_sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None),
+) -> TwoViewResult:
     """Relative pose ``X_1 = R @ X_0 + t`` of camera 1 w.r.t. camera 0 from matched pixels and known K.
 
     ``kpts0``/``kpts1`` are (N, 2) matched pixel positions (COLMAP convention) in image 0 / image 1 and
@@ -405,20 +445,43 @@ def relative_pose(kpts0: np.ndarray, kpts1: np.ndarray, K0: np.ndarray, K1: np.n
         spread = _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg, image_sizes)
     sigma = _guard(lambda: _rotation_sigma(kpts0, kpts1, K0, K1, R, t, mask, cfg.max_error_px))
     sigma = float("inf") if sigma is None else sigma
-    res = TwoViewResult("ok", "", R=R, t=t, inlier_mask=mask, num_inliers=ninl, model=model,
-                        tri_angle_deg=tri, rot_sigma_deg=sigma, rot_spread_deg=spread, support=support)
+    res = TwoViewResult(
+        "ok",
+        "",
+        R=R,
+        t=t,
+        inlier_mask=mask,
+        num_inliers=ninl,
+        model=model,
+        tri_angle_deg=tri,
+        rot_sigma_deg=sigma,
+        rot_spread_deg=spread,
+        support=support,
+    )
     if ninl < cfg.min_inliers:
         res.status, res.reason = "failed", f"too little shared surface: {ninl} inliers (need {cfg.min_inliers})"
     elif ninl / n < cfg.min_inlier_ratio:
-        res.status, res.reason = "failed", (f"matches are mostly inconsistent: {ninl}/{n} inliers "
-                                            f"({100 * ninl / n:.0f} % < {100 * cfg.min_inlier_ratio:.0f} %)")
+        res.status, res.reason = (
+            "failed",
+            (
+                f"matches are mostly inconsistent: {ninl}/{n} inliers "
+                f"({100 * ninl / n:.0f} % < {100 * cfg.min_inlier_ratio:.0f} %)"
+            ),
+        )
     elif spread is not None and spread > cfg.max_rot_spread_deg:
-        res.status, res.reason = "failed", (f"pose is unstable: the rotation changes by {spread:.1f} deg (median) when "
-                                            f"{100 * (1 - cfg.bootstrap_fraction):.0f} % of the matches are left out "
-                                            f"(> {cfg.max_rot_spread_deg:g} deg; {ninl} inliers)")
+        res.status, res.reason = (
+            "failed",
+            (
+                f"pose is unstable: the rotation changes by {spread:.1f} deg (median) when "
+                f"{100 * (1 - cfg.bootstrap_fraction):.0f} % of the matches are left out "
+                f"(> {cfg.max_rot_spread_deg:g} deg; {ninl} inliers)"
+            ),
+        )
     elif sigma > cfg.max_rot_sigma_deg:
-        res.status, res.reason = "failed", (f"rotation is ill-conditioned: 1-sigma {sigma:.1f} deg "
-                                            f"> {cfg.max_rot_sigma_deg:g} deg ({ninl} inliers)")
+        res.status, res.reason = (
+            "failed",
+            (f"rotation is ill-conditioned: 1-sigma {sigma:.1f} deg > {cfg.max_rot_sigma_deg:g} deg ({ninl} inliers)"),
+        )
     return done(res)
 
 
@@ -431,8 +494,15 @@ def _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg: TwoViewConfig, image_sizes) 
 
     n = len(kpts0)
     rng = np.random.default_rng(cfg.seed + 7919)
-    sub_cfg = dataclasses.replace(cfg, bootstrap=0, min_inliers=0, min_matches=5, min_inlier_ratio=0.0,
-                                  max_rot_sigma_deg=180.0, max_rot_spread_deg=float("inf"))
+    sub_cfg = dataclasses.replace(
+        cfg,
+        bootstrap=0,
+        min_inliers=0,
+        min_matches=5,
+        min_inlier_ratio=0.0,
+        max_rot_sigma_deg=180.0,
+        max_rot_spread_deg=float("inf"),
+    )
     spreads = []
     for b in range(cfg.bootstrap):
         idx = rng.choice(n, size=max(5, int(round(cfg.bootstrap_fraction * n))), replace=False)
@@ -445,6 +515,7 @@ def _bootstrap_spread(kpts0, kpts1, K0, K1, R, cfg: TwoViewConfig, image_sizes) 
 # ---------------------------------------------------------------------------------------------------
 # metric scale
 # ---------------------------------------------------------------------------------------------------
+
 
 def _depth_from_box(K: np.ndarray, box: np.ndarray, object_size: float) -> tuple[np.ndarray, float]:
     """Approximate object centre (camera coordinates) from its image box and its 3-D size."""
@@ -459,9 +530,16 @@ def _depth_from_box(K: np.ndarray, box: np.ndarray, object_size: float) -> tuple
     return ray / ray[2] * depth, depth
 
 
-def scale_from_box(R: np.ndarray, t: np.ndarray, K0: np.ndarray, box0: np.ndarray, K1: np.ndarray,
-                   box1: np.ndarray, object_size: float | None = None,
-                   center0: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, float]]:
+def scale_from_box(
+    R: np.ndarray,
+    t: np.ndarray,
+    K0: np.ndarray,
+    box0: np.ndarray,
+    K1: np.ndarray,
+    box1: np.ndarray,
+    object_size: float | None = None,
+    center0: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, float]]:
     """Metric translation for the relative pose ``X_1 = R X_0 + t`` (``t`` unit) from the object's boxes.
 
     The object's centre in camera 0 is ``center0`` when known (e.g. from the prompt's object pose: the

@@ -5,6 +5,7 @@ this module gathers them (for ``popesfm models``) and checks a :class:`popesfm.c
 any work, so that a misspelt backend, a device this machine lacks or missing weights are one line before a
 run writes anything.
 """
+
 from __future__ import annotations
 
 import importlib

@@ -4,6 +4,7 @@ The segmenters and descriptors load strictly (:func:`load_state_dict_file`, :fun
 :class:`popesfm.models.weights.MissingWeightsError`); the matchers' networks need every learned parameter
 but may lack derived buffers (:func:`torch_load`, :func:`load_parameters`).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -40,7 +41,8 @@ def load_checked(model: Any, sd: dict, model_name: str, path) -> None:
         ex = (missing or unexpected or badshape)[0]
         raise _weights.MissingWeightsError(
             f"{model_name}: weight file {path} does not fit the architecture ({len(missing)} missing, "
-            f"{len(unexpected)} unexpected, {len(badshape)} mis-shaped keys, e.g. {ex!r})")
+            f"{len(unexpected)} unexpected, {len(badshape)} mis-shaped keys, e.g. {ex!r})"
+        )
     model.load_state_dict(sd, strict=True)
 
 
@@ -59,5 +61,6 @@ def load_parameters(module: Any, state_dict: dict, what: str, path) -> None:
     if missing or result.unexpected_keys:
         raise RuntimeError(
             f"{what}: weight file {path} does not fit the architecture "
-            f"(missing {len(missing)} parameters, e.g. {missing[:2]}; unexpected {result.unexpected_keys[:2]})")
+            f"(missing {len(missing)} parameters, e.g. {missing[:2]}; unexpected {result.unexpected_keys[:2]})"
+        )
     module.eval()

@@ -22,11 +22,13 @@ Backends (``ModelConfig.descriptor`` / ``--descriptor``):
 * combinations ``a+b`` (e.g. ``color+sam-pool``): each part L2-normalised and weighted equally, so the
   cosine of the combination is the mean of the parts' cosines.
 """
+
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -64,8 +66,9 @@ class GlobalDescriptor(Protocol):
     def embed(self, images: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] | None = None) -> np.ndarray:
         """Descriptors of crops (H, W, 3) uint8 RGB, restricted to their masks (H, W) bool when given."""
 
-    def embed_regions(self, image: np.ndarray, masks: Sequence[np.ndarray | None],
-                      boxes: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    def embed_regions(
+        self, image: np.ndarray, masks: Sequence[np.ndarray | None], boxes: Sequence[np.ndarray] | None = None
+    ) -> np.ndarray:
         """Descriptors of regions of one full image (masks (H, W) bool of the full image and/or boxes)."""
 
 
@@ -82,8 +85,9 @@ def enlarge_box(box: np.ndarray, frac: float) -> np.ndarray:
     return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
 
 
-def crop_box(image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray | None]:
+def crop_box(
+    image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Pixels of ``image`` inside ``box`` (COLMAP corner coordinates, rounded outward); outside = black."""
     h, w = image.shape[:2]
     x0, y0 = int(np.floor(box[0])), int(np.floor(box[1]))
@@ -92,9 +96,9 @@ def crop_box(image: np.ndarray, box: np.ndarray, mask: np.ndarray | None = None
     mo = None if mask is None else np.zeros((y1 - y0, x1 - x0), bool)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
     if sx1 > sx0 and sy1 > sy0:
-        out[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = image[sy0:sy1, sx0:sx1]
+        out[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = image[sy0:sy1, sx0:sx1]
         if mask is not None and mo is not None:
-            mo[sy0 - y0:sy1 - y0, sx0 - x0:sx1 - x0] = mask[sy0:sy1, sx0:sx1]
+            mo[sy0 - y0 : sy1 - y0, sx0 - x0 : sx1 - x0] = mask[sy0:sy1, sx0:sx1]
     return out, mo
 
 
@@ -134,8 +138,9 @@ class _RegionsByCrops:
 
     params: DescriptorParams
 
-    def embed_regions(self, image: np.ndarray, masks: Sequence[np.ndarray | None],
-                      boxes: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    def embed_regions(
+        self, image: np.ndarray, masks: Sequence[np.ndarray | None], boxes: Sequence[np.ndarray] | None = None
+    ) -> np.ndarray:
         crops, cmasks = [], []
         n = len(masks) if masks is not None else len(boxes or [])
         for i in range(n):
@@ -174,8 +179,9 @@ class ColorTextureDescriptor(_RegionsByCrops):
         im, m = _resize_long(image, mask, p.color_size)
         hsv = cv2.cvtColor(im, cv2.COLOR_RGB2HSV)  # H in [0, 180), S, V in [0, 256)
         m8 = None if m is None else m.astype(np.uint8)
-        hist = cv2.calcHist([hsv], [0, 1, 2], m8, [p.hue_bins, p.sat_bins, p.val_bins],
-                            [0, 180, 0, 256, 0, 256]).ravel()
+        hist = cv2.calcHist(
+            [hsv], [0, 1, 2], m8, [p.hue_bins, p.sat_bins, p.val_bins], [0, 180, 0, 256, 0, 256]
+        ).ravel()
         colour = l2n(np.sqrt(hist / max(hist.sum(), 1.0)))
         parts = [np.sqrt(1.0 - p.texture_weight) * colour]
         if p.texture_weight > 0 and p.lbp_radii:
@@ -246,8 +252,9 @@ class SamPoolDescriptor:
     def _normalise_cells(f: np.ndarray) -> np.ndarray:
         return f / np.maximum(np.linalg.norm(f, axis=0, keepdims=True), 1e-6)
 
-    def embed_regions(self, image: np.ndarray, masks: Sequence[np.ndarray | None],
-                      boxes: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    def embed_regions(
+        self, image: np.ndarray, masks: Sequence[np.ndarray | None], boxes: Sequence[np.ndarray] | None = None
+    ) -> np.ndarray:
         feats = self._normalise_cells(self.segmenter.image_features(image))
         stride = self.segmenter.feature_stride(image.shape)
         out = []
@@ -259,7 +266,7 @@ class SamPoolDescriptor:
                     raise ValueError("embed_regions needs a non-empty mask or a box per region")
                 b = np.asarray(boxes[i], float)
                 m = np.zeros(image.shape[:2], bool)
-                m[max(int(b[1]), 0):max(int(np.ceil(b[3])), 0), max(int(b[0]), 0):max(int(np.ceil(b[2])), 0)] = True
+                m[max(int(b[1]), 0) : max(int(np.ceil(b[3])), 0), max(int(b[0]), 0) : max(int(np.ceil(b[2])), 0)] = True
             out.append(pool_feature_map(feats, stride, np.asarray(m, bool)))
         return l2n(np.stack(out)) if out else np.zeros((0, feats.shape[0]), np.float32)
 
@@ -269,14 +276,14 @@ class SamPoolDescriptor:
         side = int(getattr(self.segmenter.params, "input_long_side", SAM_INPUT_SIZE))
         im, m = _resize_long(crop, mask, min(self.params.sam_crop_long_side, side))
         mean = getattr(getattr(self.segmenter, "model", None), "pixel_mean", None)
-        fill = (np.asarray(mean.detach().cpu()).ravel() if mean is not None else np.array([124, 116, 104]))
+        fill = np.asarray(mean.detach().cpu()).ravel() if mean is not None else np.array([124, 116, 104])
         canvas = np.empty((side, side, 3), np.uint8)
         canvas[:] = np.clip(np.round(fill), 0, 255).astype(np.uint8)
         h, w = im.shape[:2]
         y0, x0 = (side - h) // 2, (side - w) // 2
-        canvas[y0:y0 + h, x0:x0 + w] = im
+        canvas[y0 : y0 + h, x0 : x0 + w] = im
         full = np.zeros((side, side), bool)
-        full[y0:y0 + h, x0:x0 + w] = True if m is None else m
+        full[y0 : y0 + h, x0 : x0 + w] = True if m is None else m
         return canvas, full
 
     def embed(self, images, masks=None) -> np.ndarray:
@@ -317,8 +324,13 @@ def load_disk(device: str = "cpu", allow_download: bool = False):
 class DiskPoolDescriptor(_RegionsByCrops):
     """DISK dense descriptors of a crop (resized to ``disk_size``), L2-normalised per pixel, mask-averaged."""
 
-    def __init__(self, device: str = "cpu", params: DescriptorParams | None = None, allow_download: bool = False,
-                 name: str = "disk-pool"):
+    def __init__(
+        self,
+        device: str = "cpu",
+        params: DescriptorParams | None = None,
+        allow_download: bool = False,
+        name: str = "disk-pool",
+    ):
         self.params = params or DescriptorParams()
         self.device = device
         self.name = name
@@ -335,8 +347,11 @@ class DiskPoolDescriptor(_RegionsByCrops):
             with torch.inference_mode():
                 _, desc = self.model.heatmap_and_dense_descriptors(x)
             d = torch.nn.functional.normalize(desc[0], dim=0).flatten(1)  # (128, H*W)
-            w = torch.ones(d.shape[1], device=self.device) if rm is None else \
-                torch.as_tensor(rm.ravel(), device=self.device).float()
+            w = (
+                torch.ones(d.shape[1], device=self.device)
+                if rm is None
+                else torch.as_tensor(rm.ravel(), device=self.device).float()
+            )
             out.append((d @ w / w.sum().clamp(min=1)).cpu().numpy())
         return l2n(np.stack(out)) if out else np.zeros((0, 128), np.float32)
 
@@ -369,7 +384,8 @@ def load_dinov2(device: str = "cpu", allow_download: bool = False, img_size: int
         sd = checkpoint_filter_fn(sd, model)
     except Exception as exc:
         raise _weights.MissingWeightsError(
-            f"dinov2: weight file {path} is not a DINOv2 ViT-S/14 checkpoint ({type(exc).__name__})") from None
+            f"dinov2: weight file {path} is not a DINOv2 ViT-S/14 checkpoint ({type(exc).__name__})"
+        ) from None
     load_checked(model, sd, "dinov2", path)
     model.eval().to(device)
     with _LOCK:
@@ -384,8 +400,14 @@ class DinoV2Descriptor(_RegionsByCrops):
     MEAN = np.array([0.485, 0.456, 0.406], np.float32)
     STD = np.array([0.229, 0.224, 0.225], np.float32)
 
-    def __init__(self, device: str = "cpu", params: DescriptorParams | None = None, allow_download: bool = False,
-                 half: bool = False, name: str = "dinov2"):
+    def __init__(
+        self,
+        device: str = "cpu",
+        params: DescriptorParams | None = None,
+        allow_download: bool = False,
+        half: bool = False,
+        name: str = "dinov2",
+    ):
         self.params = params or DescriptorParams()
         self.device = device
         self.name = name
@@ -418,7 +440,7 @@ class DinoV2Descriptor(_RegionsByCrops):
             out = []
             with torch.inference_mode(), ctx:
                 for i in range(0, len(x), step[0]):
-                    out.append(self.model.forward_features(x[i:i + step[0]])[:, 0].float().cpu().numpy())
+                    out.append(self.model.forward_features(x[i : i + step[0]])[:, 0].float().cpu().numpy())
             return out
 
         def shrink():
@@ -463,8 +485,9 @@ _BACKENDS: dict[str, tuple[list[str], str]] = {
 DEFAULT_DESCRIPTOR = "color"
 
 
-def build_descriptor(name: str | None = None, config: Any = None, segmenter: Any = None,
-                     params: DescriptorParams | None = None):
+def build_descriptor(
+    name: str | None = None, config: Any = None, segmenter: Any = None, params: DescriptorParams | None = None
+):
     """The descriptor ``name`` (default ``config.descriptor``); ``a+b`` combines backends.
 
     ``sam-pool`` uses ``segmenter`` (or builds ``config.segmenter``) so it shares the segmenter's cached
@@ -517,7 +540,17 @@ def available_backends() -> list[dict]:
             source = "; ".join(f"{h[0]}: {h[1]}" for h in hits if h is not None)
         else:
             source = "weights missing: " + "; ".join(
-                _weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None)
-        rows.append({"kind": "descriptor", "name": name, "default": name == DEFAULT_DESCRIPTOR, "weights": keys,
-                     "available": ok, "source": source, "description": desc})
+                _weights.how_to_provide(k) for k, h in zip(keys, hits) if h is None
+            )
+        rows.append(
+            {
+                "kind": "descriptor",
+                "name": name,
+                "default": name == DEFAULT_DESCRIPTOR,
+                "weights": keys,
+                "available": ok,
+                "source": source,
+                "description": desc,
+            }
+        )
     return rows

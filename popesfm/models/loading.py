@@ -6,6 +6,7 @@ missing weight then fails before any work).  Nothing is loaded at import time.  
 (:class:`popesfm.detect.Detector`), the pose task (:func:`popesfm.pose.load_models`, with the pose task's
 default backends) and the mapper take their models from here.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -22,8 +23,9 @@ class Models:
     Objects given to the constructor are used as they are.  ``config`` defaults to ``ModelConfig()``.
     """
 
-    def __init__(self, segmenter: Any = None, descriptor: Any = None, matcher: Any = None,
-                 config: ModelConfig | None = None):
+    def __init__(
+        self, segmenter: Any = None, descriptor: Any = None, matcher: Any = None, config: ModelConfig | None = None
+    ):
         self.config = config if config is not None else ModelConfig()
         self._segmenter, self._descriptor, self._matcher = segmenter, descriptor, matcher
 

@@ -6,10 +6,12 @@ released, the call is retried once with the backend's smaller setting (``shrink`
 memory too the backend moves to the CPU for good (``to_cpu``) and the call is retried there. Each step logs
 one warning on the ``popesfm`` logger (the CLI prints it as ``popesfm: warning: ...``).
 """
+
 from __future__ import annotations
 
 import logging
-from typing import Callable, TypeVar
+from collections.abc import Callable
+from typing import TypeVar
 
 log = logging.getLogger("popesfm.models")
 T = TypeVar("T")
@@ -40,8 +42,9 @@ def _free() -> None:
         pass
 
 
-def with_oom_fallback(what: str, attempt: Callable[[], T], shrink: Callable[[], str | None] | None,
-                      to_cpu: Callable[[], None]) -> T:
+def with_oom_fallback(
+    what: str, attempt: Callable[[], T], shrink: Callable[[], str | None] | None, to_cpu: Callable[[], None]
+) -> T:
     """``attempt()``; on CUDA OOM retry after ``shrink()`` (returns what it changed, e.g. ``"512 px"``, or None
     when it cannot shrink), then after ``to_cpu()``. Other exceptions, and an OOM after the move, propagate."""
     try:

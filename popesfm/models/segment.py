@@ -22,6 +22,7 @@ Coordinates: points and boxes are in COLMAP pixel coordinates (top-left image co
 the top-left pixel = (0.5, 0.5)); SAM itself expects pixel indices (centres at integers) and the
 conversion is done here. Masks are (H, W) bool in the input image's pixels.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -95,8 +96,14 @@ class Segmenter(Protocol):
     def propose(self, image: np.ndarray, points: np.ndarray | None = None) -> list[Proposal]:
         """Automatic object proposals (grid prompts, or the given (N, 2) COLMAP points), best first."""
 
-    def segment(self, image: np.ndarray, points: np.ndarray | None = None, labels: np.ndarray | None = None,
-                box: np.ndarray | None = None, multimask: bool = True) -> Proposal:
+    def segment(
+        self,
+        image: np.ndarray,
+        points: np.ndarray | None = None,
+        labels: np.ndarray | None = None,
+        box: np.ndarray | None = None,
+        multimask: bool = True,
+    ) -> Proposal:
         """The best mask for the prompt (points (N, 2) COLMAP coordinates with labels 1 = object,
         0 = background, and/or a box (x0, y0, x1, y1))."""
 
@@ -137,8 +144,15 @@ def preprocess_shape(h: int, w: int, long_side: int = SAM_INPUT_SIZE) -> tuple[i
 class SamSegmenter:
     """A SAM-family model (MobileSAM or SAM) behind the :class:`Segmenter` interface."""
 
-    def __init__(self, model: Any, name: str, device: str = "cpu", params: SegmenterParams | None = None,
-                 half: bool = False, resize_cls: Any = None):
+    def __init__(
+        self,
+        model: Any,
+        name: str,
+        device: str = "cpu",
+        params: SegmenterParams | None = None,
+        half: bool = False,
+        resize_cls: Any = None,
+    ):
         self.model = model
         self.name = name
         self.device = device
@@ -203,8 +217,11 @@ class SamSegmenter:
     def _small_encoder(self):
         """MobileSAM's TinyViT on an ``encoder_canvas`` x ``encoder_canvas`` input, or None (use 1024)."""
         side = int(self.params.encoder_canvas)
-        if (side >= SAM_INPUT_SIZE or not self.params.crop_embedding
-                or type(self.model.image_encoder).__name__ != "TinyViT"):
+        if (
+            side >= SAM_INPUT_SIZE
+            or not self.params.crop_embedding
+            or type(self.model.image_encoder).__name__ != "TinyViT"
+        ):
             return None
         enc = self._small
         if enc is None or enc.canvas != side:
@@ -273,8 +290,14 @@ class SamSegmenter:
         out[..., 1] = out[..., 1] * (nh / h) - 0.5
         return out
 
-    def _decode(self, emb: _Embedding, coords: np.ndarray | None, labels: np.ndarray | None,
-                boxes: np.ndarray | None, multimask: bool):
+    def _decode(
+        self,
+        emb: _Embedding,
+        coords: np.ndarray | None,
+        labels: np.ndarray | None,
+        boxes: np.ndarray | None,
+        multimask: bool,
+    ):
         """Decode a batch of prompts: coords (B, N, 2) / labels (B, N) / boxes (B, 4), all in SAM input
         pixels. Returns low-resolution logits (B, M, 4*hv, 4*wv) and predicted IoUs (B, M) (torch)."""
         import torch
@@ -282,8 +305,10 @@ class SamSegmenter:
         model = self.model
         pts = None
         if coords is not None:
-            pts = (torch.as_tensor(coords, dtype=torch.float32, device=self.device),
-                   torch.as_tensor(labels, dtype=torch.int64, device=self.device))
+            pts = (
+                torch.as_tensor(coords, dtype=torch.float32, device=self.device),
+                torch.as_tensor(labels, dtype=torch.int64, device=self.device),
+            )
         bx = None if boxes is None else torch.as_tensor(boxes, dtype=torch.float32, device=self.device)
         with torch.inference_mode(), self._autocast():
             sparse, dense = model.prompt_encoder(points=pts, boxes=bx, masks=None)
@@ -293,8 +318,12 @@ class SamSegmenter:
                 hv, wv = self._valid_cells(emb)
                 feats, pe, dense = feats[..., :hv, :wv], pe[..., :hv, :wv], dense[..., :hv, :wv]
             low, iou = model.mask_decoder(
-                image_embeddings=feats, image_pe=pe, sparse_prompt_embeddings=sparse,
-                dense_prompt_embeddings=dense, multimask_output=multimask)
+                image_embeddings=feats,
+                image_pe=pe,
+                sparse_prompt_embeddings=sparse,
+                dense_prompt_embeddings=dense,
+                multimask_output=multimask,
+            )
         return low.float(), iou.float()
 
     def _upsample(self, low, emb: _Embedding):
@@ -318,8 +347,14 @@ class SamSegmenter:
         box = mask_box(mask)
         return np.zeros(4) if box is None else box
 
-    def segment(self, image: np.ndarray, points: np.ndarray | None = None, labels: np.ndarray | None = None,
-                box: np.ndarray | None = None, multimask: bool = True) -> Proposal:
+    def segment(
+        self,
+        image: np.ndarray,
+        points: np.ndarray | None = None,
+        labels: np.ndarray | None = None,
+        box: np.ndarray | None = None,
+        multimask: bool = True,
+    ) -> Proposal:
         """Best-scoring mask (highest predicted IoU) for a point and/or box prompt (COLMAP coordinates).
 
         ``labels`` default to 1 (object) for every point. ``score`` is the decoder's predicted IoU.
@@ -341,7 +376,7 @@ class SamSegmenter:
             bx = self._to_input(b, emb).reshape(1, 4)
         low, iou = self._decode(emb, coords, lab, bx, multimask)
         best = int(torch.argmax(iou[0]))
-        full = self._upsample(low[0, best:best + 1], emb)[0] > self.model.mask_threshold
+        full = self._upsample(low[0, best : best + 1], emb)[0] > self.model.mask_threshold
         mask = full.cpu().numpy()
         return Proposal(mask=mask, box=self._proposal_box(mask), score=float(np.clip(float(iou[0, best]), 0, 1)))
 
@@ -386,7 +421,7 @@ class SamSegmenter:
         bs = max(1, p.points_per_batch)
         i = 0
         while i < len(pts):
-            batch = pts[i:i + bs]
+            batch = pts[i : i + bs]
             i += bs
             if covered is not None:
                 c = np.clip((batch / per_px).astype(int), 0, [covered.shape[1] - 1, covered.shape[0] - 1])
@@ -404,8 +439,12 @@ class SamSegmenter:
             stab = torch.where(union > 0, inter / union.clamp(min=1), torch.zeros_like(union))
             binm = low > thr
             area = binm.sum((-1, -2)).float() * per_px * per_px
-            keep = (iou >= p.pred_iou_thresh) & (stab >= p.stability_score_thresh) & (area >= p.min_area) \
+            keep = (
+                (iou >= p.pred_iou_thresh)
+                & (stab >= p.stability_score_thresh)
+                & (area >= p.min_area)
                 & (area <= p.max_area_frac * h * w)
+            )
             if not bool(keep.any()):
                 continue
             low, iou, binm, area = low[keep], iou[keep], binm[keep], area[keep]
@@ -437,7 +476,7 @@ class SamSegmenter:
         keep = keep[: p.max_proposals]
         out: list[Proposal] = []
         for j in range(0, len(keep), 16):
-            idx = keep[j:j + 16]
+            idx = keep[j : j + 16]
             full = (self._upsample(low[idx], emb) > self.model.mask_threshold).cpu().numpy()
             for m, s in zip(full, iou[idx].cpu().numpy()):
                 if m.sum() < p.min_area:
@@ -515,8 +554,7 @@ def _load_model(name: str, device: str, allow_download: bool) -> tuple[Any, Any]
     return model, resize_cls
 
 
-def build_segmenter(name: str | None = None, config: Any = None,
-                    params: SegmenterParams | None = None) -> SamSegmenter:
+def build_segmenter(name: str | None = None, config: Any = None, params: SegmenterParams | None = None) -> SamSegmenter:
     """The segmenter ``name`` (default ``config.segmenter``), loaded lazily and cached per (name, device).
 
     ``config`` is a :class:`popesfm.config.ModelConfig` (device, explicit weight paths, allow_download,
@@ -547,8 +585,9 @@ def available_backends() -> list[dict]:
     """One row per segmenter: kind, name, default, weights, available, source, description."""
     rows = []
     for name, (key_w, variant, desc) in _BACKENDS.items():
-        code = _MOBILE_SAM_MODULE if name == "mobilesam" else next(
-            (m for m in _SAM_MODULES if _module_available(m)), None)
+        code = (
+            _MOBILE_SAM_MODULE if name == "mobilesam" else next((m for m in _SAM_MODULES if _module_available(m)), None)
+        )
         try:
             hit = _weights.locate(key_w)
         except _weights.MissingWeightsError:
@@ -558,9 +597,15 @@ def available_backends() -> list[dict]:
             source = f"{hit[0]}: {hit[1]}"
         else:
             source = "weights missing: " + _weights.how_to_provide(key_w)
-        rows.append({
-            "kind": "segmenter", "name": name, "default": name == DEFAULT_SEGMENTER, "weights": [key_w],
-            "available": bool(hit) and has_code, "source": source if has_code else "code missing: " + str(code),
-            "description": f"{desc} [{variant}, code: {code}]",
-        })
+        rows.append(
+            {
+                "kind": "segmenter",
+                "name": name,
+                "default": name == DEFAULT_SEGMENTER,
+                "weights": [key_w],
+                "available": bool(hit) and has_code,
+                "source": source if has_code else "code missing: " + str(code),
+                "description": f"{desc} [{variant}, code: {code}]",
+            }
+        )
     return rows

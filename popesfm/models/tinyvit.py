@@ -5,6 +5,7 @@
 * :class:`StemCropTinyViT`: SAM's 1024 canvas with the convolution stem and first stage run only where the
   image is (exact).
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -29,8 +30,9 @@ class CanvasTinyViT:
         import copy
 
         if side % 64 or side < long_side:
-            raise ValueError(f"segmenter encoder_canvas must be a multiple of 64 and >= input_long_side "
-                             f"({long_side}), got {side}")
+            raise ValueError(
+                f"segmenter encoder_canvas must be a multiple of 64 and >= input_long_side ({long_side}), got {side}"
+            )
         full = int(getattr(encoder, "img_size", SAM_INPUT_SIZE))
         enc = copy.deepcopy(encoder)
         for m in enc.modules():

@@ -7,6 +7,7 @@ The world frame is the prompt camera's (its ``cam_from_world`` is the identity);
 ``X_view = R X_prompt + t`` with ``|t| = 1``, so the unit of length is the distance between the prompt camera
 and the bootstrap view.
 """
+
 from __future__ import annotations
 
 import logging
@@ -48,9 +49,12 @@ def centre_prompt_camera(run: RunState, pair_matches: PairMatches) -> None:
             pair_matches[key] = Matches(np.asarray(m.kpts0, float) + off, m.kpts1, m.confidence, m.rotation)
     Kc = K.copy()
     Kc[0, 2], Kc[1, 2] = w2 / 2.0, h2 / 2.0
-    run.report["prompt_canvas"] = {"size": [w2, h2], "offset": [round(float(off[0]), 3), round(float(off[1]), 3)],
-                                   "reason": "the crop's principal point / focal length make a camera COLMAP "
-                                             "rejects; keypoints moved onto a centred canvas (same rays)"}
+    run.report["prompt_canvas"] = {
+        "size": [w2, h2],
+        "offset": [round(float(off[0]), 3), round(float(off[1]), 3)],
+        "reason": "the crop's principal point / focal length make a camera COLMAP "
+        "rejects; keypoints moved onto a centred canvas (same rays)",
+    }
     p.K, p.width, p.height = Kc, w2, h2
 
 
@@ -62,11 +66,15 @@ def register_initial(run: RunState, pair_stats) -> bool:
     mc = run.cfg.mapper
     opts = mapper_options(run)
     tri = tri_options()
-    cands = sorted(((st.num_inliers, j) for (i, j), st in pair_stats.items() if i == 0 and
-                    st.num_inliers >= mc.min_pair_inliers), reverse=True)[: mc.init_candidates]
+    cands = sorted(
+        ((st.num_inliers, j) for (i, j), st in pair_stats.items() if i == 0 and st.num_inliers >= mc.min_pair_inliers),
+        reverse=True,
+    )[: mc.init_candidates]
     if not cands:
-        run.report["bootstrap"] = {"status": "failed", "reason": "no view shares enough verified matches with "
-                                   f"the prompt (need {mc.min_pair_inliers})"}
+        run.report["bootstrap"] = {
+            "status": "failed",
+            "reason": f"no view shares enough verified matches with the prompt (need {mc.min_pair_inliers})",
+        }
         return False
     tried = []
     best = None
@@ -80,9 +88,15 @@ def register_initial(run: RunState, pair_stats) -> bool:
         kp1 = np.asarray(run.db.read_keypoints(v.image_id))[:, :2]
         x0, x1 = kp0[corr[:, 0]], kp1[corr[:, 1]]
         tv = relative_pose(x0, x1, prompt.K, v.K, run.cfg.twoview)
-        entry = {"view": v.name, "verified_matches": int(n_in), "status": "ok" if tv.ok else "failed",
-                 "reason": tv.reason, "inliers": int(tv.num_inliers), "model": tv.model,
-                 "rot_sigma_deg": round(float(tv.rot_sigma_deg), 3) if np.isfinite(tv.rot_sigma_deg) else None}
+        entry = {
+            "view": v.name,
+            "verified_matches": int(n_in),
+            "status": "ok" if tv.ok else "failed",
+            "reason": tv.reason,
+            "inliers": int(tv.num_inliers),
+            "model": tv.model,
+            "rot_sigma_deg": round(float(tv.rot_sigma_deg), 3) if np.isfinite(tv.rot_sigma_deg) else None,
+        }
         if tv.ok and (tv.model == "rotation" or tv.t is None or np.linalg.norm(tv.t) < 1e-9):
             entry.update({"status": "failed", "reason": "no parallax (rotation-only pair)"})
         if entry["status"] != "ok":
@@ -115,8 +129,11 @@ def register_initial(run: RunState, pair_stats) -> bool:
         if npts < mc.init_min_points or angle < mc.init_min_tri_angle:
             mapper.end_reconstruction(True)
             entry["status"] = "rejected"
-            entry["reason"] = (f"{npts} points < {mc.init_min_points}" if npts < mc.init_min_points else
-                               f"median triangulation angle {angle:.2f} deg < {mc.init_min_tri_angle}")
+            entry["reason"] = (
+                f"{npts} points < {mc.init_min_points}"
+                if npts < mc.init_min_points
+                else f"median triangulation angle {angle:.2f} deg < {mc.init_min_tri_angle}"
+            )
         elif best is None or score > best[0]:
             if best is not None:
                 best[2].end_reconstruction(True)
@@ -129,14 +146,17 @@ def register_initial(run: RunState, pair_stats) -> bool:
     if best is None:
         run.report["bootstrap"]["status"] = "failed"
         run.report["bootstrap"]["reason"] = "no bootstrap pair with the prompt: " + "; ".join(
-            f"{e['view']}: {e['reason']}" for e in tried)
+            f"{e['view']}: {e['reason']}" for e in tried
+        )
         return False
     _, run.rec, run.mapper, v, _ = best
     run.report["bootstrap"].update({"status": "ok", "view": v.name})
     sigma = best[4].get("rot_sigma_deg")
     if sigma is not None and sigma > mc.bootstrap_warn_sigma_deg:
-        msg = (f"the bootstrap pair (prompt, {v.name}) determines its rotation poorly (1-sigma {sigma:.1f} deg > "
-               f"{mc.bootstrap_warn_sigma_deg:g}): a small object or little shared surface; the poses may be wrong")
+        msg = (
+            f"the bootstrap pair (prompt, {v.name}) determines its rotation poorly (1-sigma {sigma:.1f} deg > "
+            f"{mc.bootstrap_warn_sigma_deg:g}): a small object or little shared surface; the poses may be wrong"
+        )
         log.warning(msg)
         run.report["bootstrap"]["warning"] = msg
         run.report.setdefault("warnings", []).append(msg)

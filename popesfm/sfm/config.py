@@ -1,5 +1,6 @@
 """The settings of a reconstruction: :class:`MapperConfig` (``--set mapper.KEY=VALUE``) and
 :class:`ReconstructConfig`, one typed section per stage (models, detect, mapper, bundle, twoview)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -104,9 +105,14 @@ class MapperConfig:
 
     def match_options(self) -> dict:
         """The keyword arguments of :func:`popesfm.sfm.matching.match_views` these settings give."""
-        return {"crop_size": self.crop_size, "enlarge": self.crop_enlarge, "object_centric": not self.use_background,
-                "rotations": self.rotation_search, "rotation_gate": self.rotation_gate_inliers,
-                "rotation_gain": (self.rotation_gain_ratio, self.rotation_gain_margin)}
+        return {
+            "crop_size": self.crop_size,
+            "enlarge": self.crop_enlarge,
+            "object_centric": not self.use_background,
+            "rotations": self.rotation_search,
+            "rotation_gate": self.rotation_gate_inliers,
+            "rotation_gain": (self.rotation_gain_ratio, self.rotation_gain_margin),
+        }
 
     def check(self) -> None:
         """Raise ValueError (one line) for a value the mapper cannot use."""
@@ -114,20 +120,46 @@ class MapperConfig:
         from .database import CAMERA_MODELS
 
         unit = (0.0, 1.0)
-        check_fields(self, {
-            "num_neighbors": (0, None), "sequential_neighbors": (0, None), "crop_size": (32, None),
-            "crop_enlarge": (1.0, None), "cell_size": (0.0, None), "rotation_search": (1, 360),
-            "rotation_gate_inliers": (0, None), "rotation_gain_ratio": (0.0, None),
-            "min_pair_inliers": (1, None), "pair_max_error": (1e-6, None), "init_candidates": (1, None),
-            "init_min_points": (1, None), "init_min_tri_angle": (0.0, 180.0), "bootstrap_warn_sigma_deg": (0.0, None),
-            "abs_pose_min_inliers": (4, None), "abs_pose_min_inlier_ratio": unit, "abs_pose_max_error": (1e-6, None),
-            "filter_max_reproj_error": (1e-6, None), "final_max_reproj_error": (0.0, None),
-            "filter_min_tri_angle": (0.0, 180.0), "local_ba_images": (1, None),
-            "global_ba_every": (1, None), "max_reg_trials": (1, None), "retry_rounds": (0, None),
-            "retry_neighbors": (0, None), "min_silhouette_agreement": unit, "retry_min_silhouette_agreement": unit,
-            "confident_silhouette_agreement": unit, "defer_candidates": (0, None), "min_pair_consistency": unit,
-            "contradiction_min_matches": (0, None), "max_evictions": (0, None), "max_image_side": (64, None),
-            "blank_std": (0.0, None)}, {"camera_model": CAMERA_MODELS})
+        check_fields(
+            self,
+            {
+                "num_neighbors": (0, None),
+                "sequential_neighbors": (0, None),
+                "crop_size": (32, None),
+                "crop_enlarge": (1.0, None),
+                "cell_size": (0.0, None),
+                "rotation_search": (1, 360),
+                "rotation_gate_inliers": (0, None),
+                "rotation_gain_ratio": (0.0, None),
+                "min_pair_inliers": (1, None),
+                "pair_max_error": (1e-6, None),
+                "init_candidates": (1, None),
+                "init_min_points": (1, None),
+                "init_min_tri_angle": (0.0, 180.0),
+                "bootstrap_warn_sigma_deg": (0.0, None),
+                "abs_pose_min_inliers": (4, None),
+                "abs_pose_min_inlier_ratio": unit,
+                "abs_pose_max_error": (1e-6, None),
+                "filter_max_reproj_error": (1e-6, None),
+                "final_max_reproj_error": (0.0, None),
+                "filter_min_tri_angle": (0.0, 180.0),
+                "local_ba_images": (1, None),
+                "global_ba_every": (1, None),
+                "max_reg_trials": (1, None),
+                "retry_rounds": (0, None),
+                "retry_neighbors": (0, None),
+                "min_silhouette_agreement": unit,
+                "retry_min_silhouette_agreement": unit,
+                "confident_silhouette_agreement": unit,
+                "defer_candidates": (0, None),
+                "min_pair_consistency": unit,
+                "contradiction_min_matches": (0, None),
+                "max_evictions": (0, None),
+                "max_image_side": (64, None),
+                "blank_std": (0.0, None),
+            },
+            {"camera_model": CAMERA_MODELS},
+        )
 
 
 def _detect_config() -> DetectConfig:
@@ -161,8 +193,9 @@ class ReconstructConfig:
     # across views exactly (semi-dense matchers need quantisation and lose track continuity; measured on
     # synthetic scenes in docs/benchmarks.md).
     # 2048 keypoints per crop, all inside the object mask (docs/benchmarks.md, "Speed of the reconstruction")
-    models: ModelConfig = field(default_factory=lambda: ModelConfig(matcher="xfeat", descriptor="color",
-                                                                    max_keypoints=2048))
+    models: ModelConfig = field(
+        default_factory=lambda: ModelConfig(matcher="xfeat", descriptor="color", max_keypoints=2048)
+    )
     mapper: MapperConfig = field(default_factory=MapperConfig)
     detect: DetectConfig = field(default_factory=_detect_config)
     bundle: BundleConfig = field(default_factory=_bundle_config)

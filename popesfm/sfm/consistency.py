@@ -13,6 +13,7 @@ mapper can take a contradicted view out and register it again once its true neig
 Poses: pycolmap's ``cam_from_world`` (OpenCV axes, ``X_cam = R X_world + t``); the relative pose of a pair
 (a, b) is ``X_b = R_ab X_a + t_ab``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Collection
@@ -79,8 +80,9 @@ def load_verified_pairs(db) -> list[VerifiedPair]:
     return out
 
 
-def _agreeing(camera_a, camera_b, kpts_a: np.ndarray, kpts_b: np.ndarray, R: np.ndarray, t: np.ndarray,
-              max_error: float) -> np.ndarray:
+def _agreeing(
+    camera_a, camera_b, kpts_a: np.ndarray, kpts_b: np.ndarray, R: np.ndarray, t: np.ndarray, max_error: float
+) -> np.ndarray:
     """Which matches agree with ``X_b = R X_a + t``, measured as COLMAP's calibrated two-view verification
     does: Sampson distance of the normalised (undistorted) points, threshold ``max_error`` pixels divided by
     each camera's mean focal length and averaged; for ``t = 0`` the normalised transfer error of ``R``."""
@@ -96,8 +98,9 @@ def _agreeing(camera_a, camera_b, kpts_a: np.ndarray, kpts_b: np.ndarray, R: np.
     return sampson_distance(essential_from_pose(R, t), xa, xb) < thr
 
 
-def pair_support(rec, pairs: list[VerifiedPair], max_error: float, exclude: Collection[int] = frozenset()
-                 ) -> dict[int, Support]:
+def pair_support(
+    rec, pairs: list[VerifiedPair], max_error: float, exclude: Collection[int] = frozenset()
+) -> dict[int, Support]:
     """Support of every registered image of ``rec`` (pycolmap ``Reconstruction``) by the ``pairs`` whose two
     images are registered and not in ``exclude``: a match agrees when it lies within ``max_error`` pixels
     (COLMAP's verification measure, :func:`_agreeing`) of the epipolar geometry of the model's relative pose
@@ -128,13 +131,15 @@ def pair_support(rec, pairs: list[VerifiedPair], max_error: float, exclude: Coll
 def contradicted(support: dict[int, Support], min_ratio: float, min_disagreeing: int) -> list[int]:
     """The images whose share of agreeing matches is below ``min_ratio`` with at least ``min_disagreeing``
     disagreeing, lowest share first."""
-    bad = sorted((s.ratio, iid) for iid, s in support.items()
-                 if s.ratio < min_ratio and s.disagreeing >= min_disagreeing)
+    bad = sorted(
+        (s.ratio, iid) for iid, s in support.items() if s.ratio < min_ratio and s.disagreeing >= min_disagreeing
+    )
     return [iid for _, iid in bad]
 
 
-def most_contradicted(support: dict[int, Support], min_ratio: float, min_disagreeing: int,
-                      protected: set[int]) -> int | None:
+def most_contradicted(
+    support: dict[int, Support], min_ratio: float, min_disagreeing: int, protected: set[int]
+) -> int | None:
     """The registered image whose verified matches disagree most with the model (lowest share that agrees),
     among those with a share below ``min_ratio`` and at least ``min_disagreeing`` disagreeing matches;
     ``protected`` images (the mapper's: the prompt and the bootstrap view, which the model is built from) are

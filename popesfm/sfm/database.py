@@ -6,6 +6,7 @@ same keypoint id in every pair, and tracks can span many views.  Every pair is t
 calibrated two-view geometry (essential / fundamental / homography with RANSAC) before it enters the
 correspondence graph.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -48,8 +49,15 @@ def make_camera(model: str, width: int, height: int, K: np.ndarray, camera_id: i
     return cam
 
 
-def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches: Mapping[tuple[int, int], Matches],
-                   cell_size: float, min_inliers: int, max_error: float = 4.0) -> dict[tuple[int, int], PairStats]:
+def build_database(
+    db_path: Path,
+    views: list[View],
+    cameras: dict,
+    pair_matches: Mapping[tuple[int, int], Matches],
+    cell_size: float,
+    min_inliers: int,
+    max_error: float = 4.0,
+) -> dict[tuple[int, int], PairStats]:
     """Write cameras, rigs, images, frames, quantised keypoints, matches and verified geometries.
 
     ``cameras`` maps ``view.camera_key`` -> pycolmap.Camera (camera_id set); view ``image_id`` s are
@@ -112,8 +120,13 @@ def build_database(db_path: Path, views: list[View], cameras: dict, pair_matches
             db.write_matches(va.image_id, vb.image_id, pairs)
             ka, kb = stores[i].keypoints(), stores[j].keypoints()
             tvg = pycolmap.estimate_calibrated_two_view_geometry(
-                cameras[va.camera_key], ka.astype(np.float64), cameras[vb.camera_key], kb.astype(np.float64),
-                pairs, opts)
+                cameras[va.camera_key],
+                ka.astype(np.float64),
+                cameras[vb.camera_key],
+                kb.astype(np.float64),
+                pairs,
+                opts,
+            )
             n_in = len(tvg.inlier_matches)
             stats[(i, j)] = PairStats(len(pairs), n_in, int(tvg.config))
             if n_in >= min_inliers:

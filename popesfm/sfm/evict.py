@@ -3,6 +3,7 @@ disagree with the model's relative poses (a ghost registered through mirror matc
 neighbours were in) is taken out of the model and offered again later (``mapper.min_pair_consistency``,
 ``contradiction_min_matches``, ``max_evictions``); the measure itself is :mod:`popesfm.sfm.consistency`.
 """
+
 from __future__ import annotations
 
 import logging
@@ -38,8 +39,9 @@ def evict_contradicted(run: RunState, pairs: list[VerifiedPair], after: str, opt
     out = []
     while True:
         support = pair_support(run.rec, pairs, mc.pair_max_error)
-        stuck = {i for i in contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches)
-                 if i in protected}
+        stuck = {
+            i for i in contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches) if i in protected
+        }
         if stuck:
             support = pair_support(run.rec, pairs, mc.pair_max_error, exclude=stuck)
         iid = most_contradicted(support, mc.min_pair_consistency, mc.contradiction_min_matches, protected)
@@ -47,11 +49,22 @@ def evict_contradicted(run: RunState, pairs: list[VerifiedPair], after: str, opt
             break
         v, s = by_id[iid], support[iid]
         other, n_bad = s.worst()
-        entry = {"after_registering": after, "agreeing": s.agreeing, "disagreeing": s.disagreeing,
-                 "worst_pair": by_id[other].name if other in by_id else "", "worst_pair_disagreeing": n_bad}
-        log.info("%s: taken out of the model, %d of its %d verified matches with registered views disagree "
-                 "with it (%d with %s)", v.name, s.disagreeing, s.agreeing + s.disagreeing, n_bad,
-                 entry["worst_pair"])
+        entry = {
+            "after_registering": after,
+            "agreeing": s.agreeing,
+            "disagreeing": s.disagreeing,
+            "worst_pair": by_id[other].name if other in by_id else "",
+            "worst_pair_disagreeing": n_bad,
+        }
+        log.info(
+            "%s: taken out of the model, %d of its %d verified matches with registered views disagree "
+            "with it (%d with %s)",
+            v.name,
+            s.disagreeing,
+            s.agreeing + s.disagreeing,
+            n_bad,
+            entry["worst_pair"],
+        )
         run.mapper.observation_manager.deregister_frame(run.rec.image(iid).frame_id)
         v.status, v.reason = "detected", ""
         for k in ("registration_order", "silhouette_agreement", "num_points2D_with_3D", "deferred"):

@@ -4,6 +4,7 @@ files, warnings about inputs that work but probably not as meant, and digests of
 resume checks).
 
 Intrinsics ``K`` follow COLMAP's pixel convention (pixel centres at +0.5)."""
+
 from __future__ import annotations
 
 import contextlib
@@ -42,8 +43,13 @@ class Inputs:
     prompt_intrinsics: str | None = None  # --prompt-intrinsics
 
 
-def read_inputs(images: str | Path, prompt: str | Path, intrinsics: str | None = None,
-                prompt_intrinsics: str | None = None, masks: str | Path | None = None) -> Inputs:
+def read_inputs(
+    images: str | Path,
+    prompt: str | Path,
+    intrinsics: str | None = None,
+    prompt_intrinsics: str | None = None,
+    masks: str | Path | None = None,
+) -> Inputs:
     """The inputs of a reconstruction, checked before anything is written: a :class:`ReconstructError`
     (code 2, one line) when they cannot make a reconstruction (no readable image, fewer than 2 views, a
     broken prompt, bad intrinsics, ``masks`` not a folder)."""
@@ -55,23 +61,40 @@ def read_inputs(images: str | Path, prompt: str | Path, intrinsics: str | None =
     if masks is not None and not Path(masks).is_dir():
         raise ReconstructError(f"--masks: not a folder: {masks}", code=2)
     if not views:
-        raise ReconstructError(f"none of the {len(problems)} image files in {images} can be read: "
-                               + "; ".join(f"{q['name']}: {q['reason']}" for q in problems[:3]), code=2)
+        raise ReconstructError(
+            f"none of the {len(problems)} image files in {images} can be read: "
+            + "; ".join(f"{q['name']}: {q['reason']}" for q in problems[:3]),
+            code=2,
+        )
     if len(views) < 2:
         skipped = f" ({len(problems)} other file(s) skipped: {problems[0]['reason']})" if problems else ""
-        raise ReconstructError(f"need at least 2 views to reconstruct, {images} has 1 usable image{skipped}; "
-                               f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`", code=2)
-    return Inputs(images, p, views, problems, input_warnings(p, views, prompt_intrinsics),
-                  Path(masks) if masks else None, intrinsics, prompt_intrinsics)
+        raise ReconstructError(
+            f"need at least 2 views to reconstruct, {images} has 1 usable image{skipped}; "
+            f"for the pose of one view use `popesfm pose --prompt PROMPT --target VIEW`",
+            code=2,
+        )
+    return Inputs(
+        images,
+        p,
+        views,
+        problems,
+        input_warnings(p, views, prompt_intrinsics),
+        Path(masks) if masks else None,
+        intrinsics,
+        prompt_intrinsics,
+    )
 
 
-def views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | None,
-                       prompt_intrinsics: str | None) -> tuple[View, list[View], list[dict]]:
+def views_from_inputs(
+    images_dir: Path, prompt_path: Path, intrinsics: str | None, prompt_intrinsics: str | None
+) -> tuple[View, list[View], list[dict]]:
     """The prompt view and the image views (header reads only), plus per-file problems."""
     files, skipped = list_image_entries(images_dir)
     if not files:
-        raise ImageError(f"no images (png, jpg, ...) in {images_dir}"
-                         + (f" ({len(skipped)} skipped: {skipped[0][0]}: {skipped[0][1]})" if skipped else ""))
+        raise ImageError(
+            f"no images (png, jpg, ...) in {images_dir}"
+            + (f" ({len(skipped)} skipped: {skipped[0][0]}: {skipped[0][1]})" if skipped else "")
+        )
     given = parse_intrinsics(intrinsics) if intrinsics else None
     problems: list[dict] = [{"name": n, "status": "failed", "reason": why} for n, why in skipped]
     views: list[View] = []
@@ -95,13 +118,23 @@ def views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | Non
     for p, w, h in sized:
         intr = intrinsics_for_size(given, given_size, (w, h), p) if given is not None else intrinsics_prior(p, w, h)
         K = intr.K
-        views.append(View(name=p.name, path=p, width=w, height=h, K=K, intrinsics_source=intr.source,
-                          camera_key=(w, h, round(K[0, 0], 3), round(K[1, 1], 3), round(K[0, 2], 3),
-                                      round(K[1, 2], 3))))
+        views.append(
+            View(
+                name=p.name,
+                path=p,
+                width=w,
+                height=h,
+                K=K,
+                intrinsics_source=intr.source,
+                camera_key=(w, h, round(K[0, 0], 3), round(K[1, 1], 3), round(K[0, 2], 3), round(K[1, 2], 3)),
+            )
+        )
         if given is not None and (w, h) != given_size:
-            views[-1].info["intrinsics"] = (f"--intrinsics (for {given_size[0]}x{given_size[1]}) scaled to {w}x{h}"
-                                            if intr.source == "given" else
-                                            f"{intr.source} (--intrinsics are for {given_size[0]}x{given_size[1]})")
+            views[-1].info["intrinsics"] = (
+                f"--intrinsics (for {given_size[0]}x{given_size[1]}) scaled to {w}x{h}"
+                if intr.source == "given"
+                else f"{intr.source} (--intrinsics are for {given_size[0]}x{given_size[1]})"
+            )
     try:
         pw, ph = image_size(prompt_path)
         load_image(prompt_path)  # one image: read it whole now, so a corrupt prompt fails before OUT is made
@@ -121,8 +154,16 @@ def views_from_inputs(images_dir: Path, prompt_path: Path, intrinsics: str | Non
     pname = prompt_path.name
     if any(v.name == pname for v in views):
         pname = "prompt_" + pname
-    prompt = View(name=pname, path=prompt_path, width=pw, height=ph, K=pK, intrinsics_source=psrc,
-                  is_prompt=True, camera_key=("prompt",))
+    prompt = View(
+        name=pname,
+        path=prompt_path,
+        width=pw,
+        height=ph,
+        K=pK,
+        intrinsics_source=psrc,
+        is_prompt=True,
+        camera_key=("prompt",),
+    )
     return prompt, views, problems
 
 
@@ -131,13 +172,17 @@ def input_warnings(prompt: View, views: list[View], prompt_intrinsics: str | Non
     out = []
     long_views = float(np.median([max(v.width, v.height) for v in views]))
     if not prompt_intrinsics and max(prompt.width, prompt.height) > 1.5 * long_views:
-        out.append(f"the prompt ({prompt.width}x{prompt.height}) is larger than the views (longer side "
-                   f"{long_views:.0f} px), so it is not a crop of a photo like them and its default focal length "
-                   f"(the views', {prompt.K[0, 0]:.0f} px) is probably wrong: pass --prompt-intrinsics")
+        out.append(
+            f"the prompt ({prompt.width}x{prompt.height}) is larger than the views (longer side "
+            f"{long_views:.0f} px), so it is not a crop of a photo like them and its default focal length "
+            f"(the views', {prompt.K[0, 0]:.0f} px) is probably wrong: pass --prompt-intrinsics"
+        )
     sizes = sorted({(v.width, v.height) for v in views})
     if len(sizes) > 1:
-        out.append(f"the views have {len(sizes)} image sizes ({', '.join(f'{w}x{h}' for w, h in sizes[:4])}"
-                   f"{', ...' if len(sizes) > 4 else ''}): one camera per size")
+        out.append(
+            f"the views have {len(sizes)} image sizes ({', '.join(f'{w}x{h}' for w, h in sizes[:4])}"
+            f"{', ...' if len(sizes) > 4 else ''}): one camera per size"
+        )
     return out
 
 
@@ -176,8 +221,9 @@ def duplicates(files: list[Path]) -> list[str | None]:
     return out
 
 
-def intrinsics_for_size(given: Intrinsics, given_size: tuple[int, int], size: tuple[int, int], path: Path
-                         ) -> Intrinsics:
+def intrinsics_for_size(
+    given: Intrinsics, given_size: tuple[int, int], size: tuple[int, int], path: Path
+) -> Intrinsics:
     """``--intrinsics`` for a view of ``size``: as given for the most common size, scaled for the same camera at
     another resolution (same aspect ratio), else the prior of that size (one camera per size either way)."""
     (gw, gh), (w, h) = given_size, size

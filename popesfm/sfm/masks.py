@@ -3,6 +3,7 @@ detector (POPE's segment -> retrieve -> choose, :class:`popesfm.detect.Detector`
 ``cache/detections/``, the masks written to ``OUT/masks/``.  Blank frames are failed here; views larger
 than ``mapper.max_image_side`` reach the detector downscaled, their masks scaled back to the original pixels.
 """
+
 from __future__ import annotations
 
 import time
@@ -28,8 +29,7 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
     if masks_dir is not None and (Path(masks_dir) / (Path(prompt.path).name)).exists():
         prompt_mask = load_mask(Path(masks_dir) / Path(prompt.path).name)
     prompt_crop = None
-    need_detector = masks_dir is None and any(read_cached_npz(det_cache / f"{v.name}.npz") is None
-                                              for v in run.views)
+    need_detector = masks_dir is None and any(read_cached_npz(det_cache / f"{v.name}.npz") is None for v in run.views)
     cached_prompt_mask = run.layout.mask_path(prompt.name)
     if prompt_mask is None and cached_prompt_mask.is_file():
         prompt_mask = load_mask(cached_prompt_mask)  # segmented in an earlier (interrupted) run
@@ -40,8 +40,12 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
 
         # the detector segments the prompt (a tight view of the object) once; reused for every view
         prompt_crop = run.model("detector").prepare_prompt(prompt_img, prompt.K, None)
-        prompt_mask = cv2.resize(prompt_crop.mask.astype(np.uint8), (prompt.width, prompt.height),
-                                 interpolation=cv2.INTER_NEAREST) > 0
+        prompt_mask = (
+            cv2.resize(
+                prompt_crop.mask.astype(np.uint8), (prompt.width, prompt.height), interpolation=cv2.INTER_NEAREST
+            )
+            > 0
+        )
     elif need_detector:
         prompt_crop = run.model("detector").prepare_prompt(prompt_img, prompt.K, prompt_mask)
     if prompt_mask is None:
@@ -69,8 +73,10 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
             run.write_report()
             continue
         if (image.shape[1], image.shape[0]) != (v.width, v.height):  # the file changed since its header was read
-            v.status, v.reason = "failed", (f"image is {image.shape[1]}x{image.shape[0]}, its header said "
-                                            f"{v.width}x{v.height}")
+            v.status, v.reason = (
+                "failed",
+                (f"image is {image.shape[1]}x{image.shape[0]}, its header said {v.width}x{v.height}"),
+            )
             continue
         blank = blank_reason(image, run.cfg.mapper.blank_std)
         if blank:
@@ -95,8 +101,9 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
                     found, score = True, 1.0
         else:
             small, K_small, scale = downscaled(image, v.K, run.cfg.mapper.max_image_side)
-            det = run.model("detector").detect(prompt_img, prompt_mask, small, K_prompt=prompt.K, K_target=K_small,
-                                               prompt=prompt_crop, matches=False)
+            det = run.model("detector").detect(
+                prompt_img, prompt_mask, small, K_prompt=prompt.K, K_target=K_small, prompt=prompt_crop, matches=False
+            )
             del small
             score = float(getattr(det, "score", 0.0))
             if det.ok:
@@ -104,8 +111,12 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
                 if scale != 1.0:  # back to the original pixels
                     import cv2
 
-                    mask = cv2.resize(np.asarray(mask, np.uint8) * 255, (v.width, v.height),
-                                      interpolation=cv2.INTER_LINEAR) > 127
+                    mask = (
+                        cv2.resize(
+                            np.asarray(mask, np.uint8) * 255, (v.width, v.height), interpolation=cv2.INTER_LINEAR
+                        )
+                        > 127
+                    )
                     v.info["detected_at"] = [int(round(v.width * scale)), int(round(v.height * scale))]
             else:
                 reason = det.reason or "object not found"
@@ -115,8 +126,13 @@ def detect_objects(run: RunState, masks_dir: Path | None) -> None:
             v.box, v.mask_path, v.status = mask_box(mask), mpath, "detected"
         else:
             v.status, v.reason = "failed", reason
-        np.savez(cache_file.with_name(cache_file.name + ".tmp.npz"), found=found, score=score, reason=reason,
-                 box=v.box if v.box is not None else np.zeros(4))
+        np.savez(
+            cache_file.with_name(cache_file.name + ".tmp.npz"),
+            found=found,
+            score=score,
+            reason=reason,
+            box=v.box if v.box is not None else np.zeros(4),
+        )
         cache_file.with_name(cache_file.name + ".tmp.npz").replace(cache_file)
         v.info["detection"] = {"score": round(score, 4), "reason": reason}
         v.info.setdefault("seconds", {})["detect"] = round(time.time() - t, 3)
@@ -168,6 +184,8 @@ def require_detections(run: RunState) -> list[View]:
     if not found:  # nothing to reconstruct: say why, per view in report.json
         run.write_report(finished=True)
         reasons = "; ".join(f"{v.name}: {v.reason}" for v in run.views[:3])
-        raise ReconstructError(f"the object was not found in any of the {len(run.views)} views ({reasons}"
-                               f"{'; ...' if len(run.views) > 3 else ''}); details in {run.layout.report}")
+        raise ReconstructError(
+            f"the object was not found in any of the {len(run.views)} views ({reasons}"
+            f"{'; ...' if len(run.views) > 3 else ''}); details in {run.layout.report}"
+        )
     return found

@@ -5,6 +5,7 @@ global descriptors of the object crops), so the number of matched pairs grows li
 never all pairs.  Matches are computed on the crops (object-centric: keypoints restricted to the object
 masks) and mapped back to full-image pixel coordinates (COLMAP convention).
 """
+
 from __future__ import annotations
 
 import logging
@@ -20,8 +21,9 @@ from .views import View
 log = logging.getLogger("popesfm.matching")
 
 
-def select_pairs(num_views: int, descriptors: np.ndarray | None, k: int,
-                 prompt_index: int | None = None, sequential: int = 0) -> list[tuple[int, int]]:
+def select_pairs(
+    num_views: int, descriptors: np.ndarray | None, k: int, prompt_index: int | None = None, sequential: int = 0
+) -> list[tuple[int, int]]:
     """Pairs (i, j), i < j, over ``num_views`` items (the prompt included, at ``prompt_index``).
 
     The prompt is paired with every view; each view with its ``k`` nearest views by descriptor cosine
@@ -66,9 +68,18 @@ def _cache_file(cache_dir: Path, a: View, b: View) -> Path:
     return cache_dir / "matches" / f"{a.name}__{b.name}.npz"
 
 
-def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, object_centric: bool,
-                cache_dir: Path | None = None, rotations: int = 1, rotation_gate: int = 100,
-                rotation_gain: tuple[float, float] = (1.3, 10.0)) -> Matches:
+def match_views(
+    matcher,
+    a: View,
+    b: View,
+    crop_size: int,
+    enlarge: float,
+    object_centric: bool,
+    cache_dir: Path | None = None,
+    rotations: int = 1,
+    rotation_gate: int = 100,
+    rotation_gain: tuple[float, float] = (1.3, 10.0),
+) -> Matches:
     """Match two views on their object crops (cached); returns full-image pixel coordinates.
 
     ``rotations`` > 1 adds an in-plane rotation search: views of an object from above, or of its top face
@@ -107,8 +118,12 @@ def match_views(matcher, a: View, b: View, crop_size: int, enlarge: float, objec
             except RuntimeError as exc:  # e.g. out of GPU memory while scoring: this pair upright only
                 import logging
 
-                logging.getLogger(__name__).warning("rotation search skipped for %s - %s: %s", a.name, b.name,
-                                                    str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+                logging.getLogger(__name__).warning(
+                    "rotation search skipped for %s - %s: %s",
+                    a.name,
+                    b.name,
+                    str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+                )
                 best = 0.0
         if best:
             m = matcher.match(ca.image, cb.image, ca.mask, cb.mask, rotation=best)
@@ -218,7 +233,10 @@ def _same_as_file(f: Path, m: Matches) -> bool:
     """The cache file ``f`` holds exactly ``m`` (so ``m`` can be dropped and read back from it)."""
     try:
         with np.load(f) as d:
-            return (np.array_equal(d["kpts0"], m.kpts0) and np.array_equal(d["kpts1"], m.kpts1)
-                    and np.array_equal(d["confidence"], m.confidence))
+            return (
+                np.array_equal(d["kpts0"], m.kpts0)
+                and np.array_equal(d["kpts1"], m.kpts1)
+                and np.array_equal(d["confidence"], m.confidence)
+            )
     except Exception:  # missing or unreadable: keep the matches in memory instead
         return False

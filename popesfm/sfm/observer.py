@@ -4,6 +4,7 @@ The mapper calls an observer while it works; the progress bar (:mod:`popesfm.pro
 viewer (:mod:`popesfm.viewer`) are observers, :class:`CompositeObserver` forwards to several.  This
 module imports nothing of popesfm, so any layer may implement the protocol.
 """
+
 from __future__ import annotations
 
 import sys
@@ -20,8 +21,9 @@ class ObserverProtocol(Protocol):
 
     def on_start(self, view_names: list[str], prompt_name: str) -> None: ...
 
-    def on_stage(self, view_name: str, stage: str, image: np.ndarray | None = None,
-                 mask: np.ndarray | None = None) -> None: ...
+    def on_stage(
+        self, view_name: str, stage: str, image: np.ndarray | None = None, mask: np.ndarray | None = None
+    ) -> None: ...
 
     def on_update(self, rec: Any, report: dict) -> None: ...
 
@@ -50,8 +52,9 @@ class ReconstructionObserver:
     def on_start(self, view_names: list[str], prompt_name: str) -> None:
         pass
 
-    def on_stage(self, view_name: str, stage: str, image: np.ndarray | None = None,
-                 mask: np.ndarray | None = None) -> None:
+    def on_stage(
+        self, view_name: str, stage: str, image: np.ndarray | None = None, mask: np.ndarray | None = None
+    ) -> None:
         pass
 
     def on_update(self, rec: Any, report: dict) -> None:

@@ -9,6 +9,7 @@
   whole life. The kernel drops it when the process ends, however it ends, so a crashed run leaves no stale
   lock; a second run on the same folder is refused naming the holder.
 """
+
 from __future__ import annotations
 
 import errno
@@ -47,11 +48,15 @@ def read_marker(root: Path) -> dict | None:
     except (OSError, ValueError):
         data = None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise OutputFolderError(f"{path} is damaged (not a popesfm marker); if {root} is a popesfm output "
-                                f"folder, delete it by hand to start again")
+        raise OutputFolderError(
+            f"{path} is damaged (not a popesfm marker); if {root} is a popesfm output "
+            f"folder, delete it by hand to start again"
+        )
     if not isinstance(data.get("version"), int) or data["version"] > FORMAT_VERSION:
-        raise OutputFolderError(f"{root} was written by a newer popesfm (output format version "
-                                f"{data.get('version')!r}; this one reads {FORMAT_VERSION}): use that version")
+        raise OutputFolderError(
+            f"{root} was written by a newer popesfm (output format version "
+            f"{data.get('version')!r}; this one reads {FORMAT_VERSION}): use that version"
+        )
     return data
 
 
@@ -66,8 +71,15 @@ def is_output_folder(root: Path) -> bool:
 def _write_marker(root: Path) -> None:
     from .. import __version__
 
-    atomic_write_json(root / MARKER, {"format": FORMAT, "version": FORMAT_VERSION, "popesfm": __version__,
-                                      "created": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    atomic_write_json(
+        root / MARKER,
+        {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "popesfm": __version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        },
+    )
 
 
 @dataclass
@@ -94,9 +106,11 @@ class OutputClaim:
     def record_failure(self) -> None:
         """Write the exception being handled, with its traceback, to ``OUT/log.txt`` (not to the console)."""
         if self.log_handler is not None:
-            self.log_handler.handle(logging.getLogger("popesfm").makeRecord(
-                "popesfm", logging.ERROR, __file__, 0, "the run stopped on an unexpected error", (),
-                sys.exc_info()))
+            self.log_handler.handle(
+                logging.getLogger("popesfm").makeRecord(
+                    "popesfm", logging.ERROR, __file__, 0, "the run stopped on an unexpected error", (), sys.exc_info()
+                )
+            )
 
     def release(self) -> None:
         if self.log_handler is not None:
@@ -129,8 +143,10 @@ def _lock(root: Path) -> IO[str]:
         f.seek(0)
         holder = f.read().strip() or "another process"
         f.close()
-        raise OutputFolderError(f"{root} is in use by another popesfm run ({holder}); wait for it to end or "
-                                f"stop it, or choose another --out") from None
+        raise OutputFolderError(
+            f"{root} is in use by another popesfm run ({holder}); wait for it to end or "
+            f"stop it, or choose another --out"
+        ) from None
     f.seek(0)
     f.truncate()
     cmd = " ".join(Path(a).name if i == 0 else a for i, a in enumerate(sys.argv))[:200]
@@ -142,8 +158,11 @@ def _lock(root: Path) -> IO[str]:
 def _atomic_leftover(name: str) -> bool:
     """A temporary file of an atomic writer (``.report.json.XXXX.tmp``, ``.points.ply.XXXX.tmp.ply``) that an
     interrupted write left."""
-    return (name.startswith(".") and name.endswith((".tmp", ".tmp.ply"))
-            and any(name[1:].startswith(o + ".") for o in OWNED))
+    return (
+        name.startswith(".")
+        and name.endswith((".tmp", ".tmp.ply"))
+        and any(name[1:].startswith(o + ".") for o in OWNED)
+    )
 
 
 def _user_entries(root: Path) -> list[str]:
@@ -167,16 +186,19 @@ def claim_output(out: Path | str, resume: bool = False, overwrite: bool = False)
         shown = ", ".join(others[:3]) + (", ..." if len(others) > 3 else "")
         if resume or overwrite:
             flag = "--resume" if resume else "--overwrite"
-            raise OutputFolderError(f"{flag}: {root} is not a popesfm output folder (no {MARKER} marker; it holds "
-                                    f"{shown}); nothing was changed in it: choose a new or empty --out")
-        raise OutputFolderError(f"output folder {root} exists and is not empty ({shown}); choose a new or empty "
-                                f"--out")
+            raise OutputFolderError(
+                f"{flag}: {root} is not a popesfm output folder (no {MARKER} marker; it holds "
+                f"{shown}); nothing was changed in it: choose a new or empty --out"
+            )
+        raise OutputFolderError(f"output folder {root} exists and is not empty ({shown}); choose a new or empty --out")
     root.mkdir(parents=True, exist_ok=True)
     claim = OutputClaim(OutputLayout(root), _lock(root))
     try:
         if marker is not None and others and not (resume or overwrite):
-            raise OutputFolderError(f"output folder {root} holds an earlier popesfm run; pass --resume to continue "
-                                    f"it or --overwrite to start again")
+            raise OutputFolderError(
+                f"output folder {root} holds an earlier popesfm run; pass --resume to continue "
+                f"it or --overwrite to start again"
+            )
         if marker is not None and overwrite:
             for p in root.iterdir():
                 if p.name in OWNED or _atomic_leftover(p.name):

@@ -1,5 +1,6 @@
 """The run's last stage: ``OUT/points.ply`` (:func:`write_points_ply`), the final model and the finished
 report (:func:`write_outputs`, which returns the :class:`~popesfm.sfm.report.ReconstructResult`)."""
+
 from __future__ import annotations
 
 import logging

@@ -6,6 +6,7 @@ in file order; pairs an earlier run's retry pass added are appended) and matches
 (cached in ``cache/matches/``).  :func:`verify_pairs` writes the COLMAP database (quantised keypoints,
 matches, two-view geometries) and loads its correspondence graph into ``run.cache``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -65,8 +66,9 @@ def match_pairs(run: RunState) -> MatchStore:
         full = np.zeros((len(run.all), descs.shape[1]), np.float32)
         full[active] = descs
     run.descs = full
-    sub_pairs = select_pairs(len(active), None if descs is None else descs, k, prompt_index=0,
-                             sequential=mc.sequential_neighbors)
+    sub_pairs = select_pairs(
+        len(active), None if descs is None else descs, k, prompt_index=0, sequential=mc.sequential_neighbors
+    )
     pairs = [(active[a], active[b]) for a, b in sub_pairs]
     # pairs an earlier (interrupted) run's retry pass added: appended, as then, so keypoint ids match
     seen = set(pairs)
@@ -125,11 +127,13 @@ def open_graph(run: RunState, db_path: Path, cameras: dict, pair_matches: PairMa
     mc = run.cfg.mapper
     if run.db is not None:
         run.db.close()
-    stats = build_database(db_path, run.all, cameras, pair_matches, mc.cell_size, mc.min_pair_inliers,
-                           mc.pair_max_error)
+    stats = build_database(
+        db_path, run.all, cameras, pair_matches, mc.cell_size, mc.min_pair_inliers, mc.pair_max_error
+    )
     run.pair_stats = stats
-    run.report["pair_stats"] = {f"{run.all[i].name}|{run.all[j].name}": [s.num_matches, s.num_inliers]
-                                for (i, j), s in stats.items()}
+    run.report["pair_stats"] = {
+        f"{run.all[i].name}|{run.all[j].name}": [s.num_matches, s.num_inliers] for (i, j), s in stats.items()
+    }
     run.db = pycolmap.Database.open(str(db_path))
     copt = pycolmap.DatabaseCacheOptions()
     copt.min_num_matches = mc.min_pair_inliers
@@ -147,8 +151,10 @@ def sync_keypoints(rec, db) -> None:
         pts = img.points2D
         n = len(pts)
         if len(kp) < n:
-            raise ReconstructError(f"{img.name}: the model has {n} keypoints, cache/database.db only {len(kp)}; "
-                                   f"the cache does not belong to this model (start again with --overwrite)")
+            raise ReconstructError(
+                f"{img.name}: the model has {n} keypoints, cache/database.db only {len(kp)}; "
+                f"the cache does not belong to this model (start again with --overwrite)"
+            )
         for k in range(n):
             pts[k].xy = kp[k]
         for k in range(n, len(kp)):
@@ -166,8 +172,9 @@ def verify_pairs(run: RunState, pair_matches: PairMatches) -> PairGraph:
     cameras: dict = {}
     for v in run.all:
         if v.camera_key not in cameras:
-            cameras[v.camera_key] = make_camera("PINHOLE" if v.is_prompt else run.cfg.mapper.camera_model,
-                                                v.width, v.height, v.K, len(cameras) + 1)
+            cameras[v.camera_key] = make_camera(
+                "PINHOLE" if v.is_prompt else run.cfg.mapper.camera_model, v.width, v.height, v.K, len(cameras) + 1
+            )
     db_path = run.layout.cache / "database.db"
     stats = open_graph(run, db_path, cameras, pair_matches)
     for (i, j), s in stats.items():

@@ -27,6 +27,7 @@ Poses in the output follow pycolmap: ``cam_from_world`` (OpenCV axes); the world
 camera's frame (its pose is the identity) and the unit of length is the distance between the prompt
 camera and the first registered view unless ``object_size`` is given.
 """
+
 from __future__ import annotations
 
 import logging
@@ -58,10 +59,20 @@ from .state import DamagedOutputError, OutputLayout
 log = logging.getLogger(__name__)
 
 
-def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config: ReconstructConfig | None = None,
-                *, intrinsics: str | None = None, prompt_intrinsics: str | None = None,
-                masks: str | Path | None = None, resume: bool = False, overwrite: bool = False,
-                observer=None, progress: bool = False) -> ReconstructResult:
+def reconstruct(
+    images: str | Path,
+    prompt: str | Path,
+    out: str | Path,
+    config: ReconstructConfig | None = None,
+    *,
+    intrinsics: str | None = None,
+    prompt_intrinsics: str | None = None,
+    masks: str | Path | None = None,
+    resume: bool = False,
+    overwrite: bool = False,
+    observer=None,
+    progress: bool = False,
+) -> ReconstructResult:
     """Reconstruct the prompted object from a folder of images; writes ``out/`` (see popesfm.sfm.state).
 
     ``intrinsics`` / ``prompt_intrinsics``: ``"fx,fy,cx,cy"`` (COLMAP pixel convention); without them a
@@ -77,8 +88,14 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         raise ReconstructError(str(exc), code=2) from None
     try:
         claim.start_log()
-        log.info("popesfm reconstruct %s --prompt %s --out %s (%d views%s)", inputs.images, inputs.prompt.path, out,
-                 len(inputs.views), ", resumed" if resume else "")
+        log.info(
+            "popesfm reconstruct %s --prompt %s --out %s (%d views%s)",
+            inputs.images,
+            inputs.prompt.path,
+            out,
+            len(inputs.views),
+            ", resumed" if resume else "",
+        )
         return run_stages(claim.layout, cfg, inputs, resume, observer)
     except DamagedOutputError as exc:
         raise ReconstructError(str(exc), code=2) from None
@@ -90,11 +107,17 @@ def reconstruct(images: str | Path, prompt: str | Path, out: str | Path, config:
         claim.release()
 
 
-def run_stages(layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, resume: bool,
-               observer=None) -> ReconstructResult:
+def run_stages(
+    layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, resume: bool, observer=None
+) -> ReconstructResult:
     """The stages of :func:`reconstruct`, in its claimed (marked, locked) output folder ``layout``."""
-    settings = cache_settings(cfg, inputs.masks, inputs.intrinsics, inputs.prompt_intrinsics,
-                              input_digests(inputs.prompt, inputs.views, inputs.masks))
+    settings = cache_settings(
+        cfg,
+        inputs.masks,
+        inputs.intrinsics,
+        inputs.prompt_intrinsics,
+        input_digests(inputs.prompt, inputs.views, inputs.masks),
+    )
     check_cache_settings(layout, settings, resume)  # a resume with other inputs or settings is refused
     for w in inputs.warnings:
         log.warning(w)
@@ -103,22 +126,22 @@ def run_stages(layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, res
     if done is not None:  # the same inputs and settings, already finished: nothing to redo
         return done
     run = start_run(layout, cfg, inputs, prev, observer)
-    detect_objects(run, inputs.masks)               # masks: the object in every view
+    detect_objects(run, inputs.masks)  # masks: the object in every view
     require_detections(run)
-    pair_matches = match_pairs(run)                 # pairs, matched on the object crops
+    pair_matches = match_pairs(run)  # pairs, matched on the object crops
     centre_prompt_camera(run, pair_matches)
-    graph = verify_pairs(run, pair_matches)         # two-view geometry -> correspondence graph
+    graph = verify_pairs(run, pair_matches)  # two-view geometry -> correspondence graph
     if not (resume and resume_model(run, prev)):
-        bootstrap(run, graph.stats)                 # prompt + best partner
-    register_views(run)                             # the incremental loop
+        bootstrap(run, graph.stats)  # prompt + best partner
+    register_views(run)  # the incremental loop
     global_refine(run)
-    retry_failed(run, pair_matches, graph)          # failed views against more registered views
+    retry_failed(run, pair_matches, graph)  # failed views against more registered views
     if run.rec.num_reg_images() > 2:
         global_refine(run)
     polish(run)
-    record_pair_consistency(run)                    # verification, for the report
+    record_pair_consistency(run)  # verification, for the report
     finalise_failures(run)
-    return write_outputs(run)                       # points.ply, sparse/0, report.json
+    return write_outputs(run)  # points.ply, sparse/0, report.json
 
 
 def checked_config(config: ReconstructConfig | None) -> ReconstructConfig:
@@ -147,10 +170,15 @@ def start_run(layout: OutputLayout, cfg: ReconstructConfig, inputs: Inputs, prev
         run.report["resumed"] = int(prev.get("resumed", 0))
     p, views = inputs.prompt, inputs.views
     run.prompt, run.views, run.all = p, views, [p] + views
-    run.report.update({"images_dir": str(inputs.images), "unreadable": inputs.problems, "warnings": inputs.warnings,
-                       "config": config_dict(cfg),
-                       "intrinsics": {"views": sorted({v.intrinsics_source for v in views}),
-                                      "prompt": p.intrinsics_source}})
+    run.report.update(
+        {
+            "images_dir": str(inputs.images),
+            "unreadable": inputs.problems,
+            "warnings": inputs.warnings,
+            "config": config_dict(cfg),
+            "intrinsics": {"views": sorted({v.intrinsics_source for v in views}), "prompt": p.intrinsics_source},
+        }
+    )
     if observer is not None:
         try:
             observer.on_start([v.name for v in views], p.name)

@@ -1,6 +1,7 @@
 """Global refinement: bundle adjustment of the whole model, retriangulation, track merging and filtering
 (:func:`global_refine`), and the final polish that drops the observations beyond
 ``mapper.final_max_reproj_error`` and adjusts again (:func:`polish`)."""
+
 from __future__ import annotations
 
 from .run import RunState, bundle, mapper_options, tri_options
@@ -29,5 +30,8 @@ def polish(run: RunState) -> None:
         run.mapper.filter_points(opts)
         bundle(run, None, "final bundle adjustment")
     run.mapper.filter_points(opts)
-    run.report["polish"] = {"max_reproj_error": limit, "observations_before": int(before),
-                            "observations_after": int(run.rec.compute_num_observations())}
+    run.report["polish"] = {
+        "max_reproj_error": limit,
+        "observations_before": int(before),
+        "observations_after": int(run.rec.compute_num_observations()),
+    }

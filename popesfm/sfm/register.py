@@ -7,6 +7,7 @@ triangulation, local bundle adjustment, track merging and filtering, the check f
 A view that does not register gets a precise reason (:func:`failure_reason`, :func:`finalise_failures`).
 Poses follow pycolmap: ``cam_from_world`` (OpenCV axes), world = the prompt camera's frame.
 """
+
 from __future__ import annotations
 
 import logging
@@ -63,9 +64,12 @@ def register_views(run: RunState, min_agreement: float | None = None, defer: boo
 
     def may_try(iid: int) -> bool:
         v = by_id[iid]
-        return (v.status != "registered" and failures.get(iid, 0) < mc.max_reg_trials
-                and len(v.info.get("evicted", [])) < mc.max_evictions
-                and registered_neighbours(iid) > waiting.get(iid, -1))
+        return (
+            v.status != "registered"
+            and failures.get(iid, 0) < mc.max_reg_trials
+            and len(v.info.get("evicted", [])) < mc.max_evictions
+            and registered_neighbours(iid) > waiting.get(iid, -1)
+        )
 
     def attempt(iid: int) -> float | None:
         """Register ``iid`` by PnP; None when it fails or is vetoed, else its silhouette agreement."""
@@ -133,8 +137,13 @@ def register_views(run: RunState, min_agreement: float | None = None, defer: boo
         run.checkpoint()
 
 
-def confident_first(candidates: Sequence[T], attempt: Callable[[T], float | None], undo: Callable[[T], None],
-                    confident: float, max_deferred: int) -> tuple[T | None, bool]:
+def confident_first(
+    candidates: Sequence[T],
+    attempt: Callable[[T], float | None],
+    undo: Callable[[T], None],
+    confident: float,
+    max_deferred: int,
+) -> tuple[T | None, bool]:
     """The candidate to register now, and whether it had been put back.
 
     Candidates are tried in order; ``attempt(c)`` registers c and returns its silhouette agreement (None:
@@ -190,13 +199,21 @@ def pose_veto(run: RunState, v: View, min_agreement: float) -> tuple[str, float]
         if done is not None:
             done["agreement_before"] = round(agree, 4)
             v.info["mask_completed"] = done
-            log.info("%s: mask completed by the pose (%d -> %d px), agreement %.1f%% -> %.1f%%", v.name,
-                     done["area_before"], done["area_after"], 100 * agree, 100 * done["agreement_after"])
+            log.info(
+                "%s: mask completed by the pose (%d -> %d px), agreement %.1f%% -> %.1f%%",
+                v.name,
+                done["area_before"],
+                done["area_after"],
+                100 * agree,
+                100 * done["agreement_after"],
+            )
             return "", float(done["agreement_after"])
     if np.isfinite(agree) and agree < min_agreement:
-        return (f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
-                f"project onto the object's silhouette (< {100 * min_agreement:.1f}%: a repeated "
-                f"or symmetric structure matched to the wrong side, or a mask that misses part of the object)"), agree
+        return (
+            f"PnP pose ({img.num_points3D} inliers) rejected: only {100 * agree:.1f}% of the model's points "
+            f"project onto the object's silhouette (< {100 * min_agreement:.1f}%: a repeated "
+            f"or symmetric structure matched to the wrong side, or a mask that misses part of the object)"
+        ), agree
     return "", agree
 
 
@@ -235,8 +252,9 @@ def failure_reason(run: RunState, v: View) -> str:
         if len(pts2) >= 4:
             eo = pycolmap.AbsolutePoseEstimationOptions()
             eo.ransac.max_error = mc.abs_pose_max_error
-            res = pycolmap.estimate_and_refine_absolute_pose(np.array(pts2), np.array(pts3),
-                                                             run.rec.camera(img.camera_id), eo)
+            res = pycolmap.estimate_and_refine_absolute_pose(
+                np.array(pts2), np.array(pts3), run.rec.camera(img.camera_id), eo
+            )
             n_in = 0 if res is None else int(np.sum(res["inlier_mask"]))
             ratio = n_in / max(len(pts2), 1)
             if n_in < mc.abs_pose_min_inliers:
@@ -264,7 +282,9 @@ def finalise_failures(run: RunState) -> None:
             v.status, v.reason = "failed", v.info.pop("vetoed", "") or failure_reason(run, v)
             if v.info.get("evicted"):
                 n = len(v.info["evicted"])
-                v.reason += (f" (registered {n} time{'s' if n > 1 else ''} before and taken out: its verified "
-                             f"matches contradicted that pose)")
+                v.reason += (
+                    f" (registered {n} time{'s' if n > 1 else ''} before and taken out: its verified "
+                    f"matches contradicted that pose)"
+                )
             if v.info.get("retry_pairs"):
                 v.reason += f" (after the retry pass: matched to {v.info['retry_pairs']} more registered views)"

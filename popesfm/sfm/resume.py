@@ -2,6 +2,7 @@
 why a ``--resume`` with other inputs or settings is refused (:func:`resume_refusal`), the no-op of a finished
 folder (:func:`finished_result`) and the continuation from the checkpointed model (:func:`resume_model`).
 """
+
 from __future__ import annotations
 
 import json
@@ -20,9 +21,20 @@ log = logging.getLogger(__name__)
 # what the files of cache/ (detections, masks, descriptors, matches, the database's keypoint ids: they follow
 # the pair list, so the pair selection too) and the checkpointed model's cameras were computed with: a resume
 # with other values would mix the two
-_CACHE_MAPPER_KEYS = ("num_neighbors", "sequential_neighbors", "crop_size", "crop_enlarge", "cell_size",
-                      "rotation_search", "rotation_gate_inliers", "rotation_gain_ratio", "rotation_gain_margin",
-                      "use_background", "blank_std", "camera_model")
+_CACHE_MAPPER_KEYS = (
+    "num_neighbors",
+    "sequential_neighbors",
+    "crop_size",
+    "crop_enlarge",
+    "cell_size",
+    "rotation_search",
+    "rotation_gate_inliers",
+    "rotation_gain_ratio",
+    "rotation_gain_margin",
+    "use_background",
+    "blank_std",
+    "camera_model",
+)
 
 
 _CACHE_MODEL_SKIP = ("device", "weights", "allow_download", "half")  # how a model runs, not what it computes
@@ -38,16 +50,20 @@ def input_differences(old, new) -> list[str]:
     out = ["the prompt image changed"] if "prompt" in old and "prompt" in new and old["prompt"] != new["prompt"] else []
     a, b = old.get("views"), new.get("views")
     if isinstance(a, dict) and isinstance(b, dict):
-        for label, names in (("changed", [k for k in a if k in b and a[k] != b[k]]),
-                             ("new", [k for k in b if k not in a]), ("gone", [k for k in a if k not in b])):
+        for label, names in (
+            ("changed", [k for k in a if k in b and a[k] != b[k]]),
+            ("new", [k for k in b if k not in a]),
+            ("gone", [k for k in a if k not in b]),
+        ):
             if names:
                 names = sorted(names)
                 out.append(f"{len(names)} image(s) {label}: {', '.join(names[:3])}{', ...' if len(names) > 3 else ''}")
     return out
 
 
-def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None,
-                   inputs: dict | None = None) -> dict:
+def cache_settings(
+    cfg: ReconstructConfig, masks, intrinsics: str | None, prompt_intrinsics: str | None, inputs: dict | None = None
+) -> dict:
     """The settings the cached results of an output folder depend on (``cache/settings.json``), as JSON reads
     them back; ``inputs`` (:func:`input_digests`): the input files themselves."""
     c = config_dict(cfg)
@@ -59,11 +75,14 @@ def cache_settings(cfg: ReconstructConfig, masks, intrinsics: str | None, prompt
     def numbers(text: str | None):
         return None if text is None else [round(float(x), 6) for x in str(text).split(",")]
 
-    out = {"models": {k: v for k, v in c["models"].items() if k not in skip},
-           "detect": c["detect"] if masks is None else "(--masks given)",
-           "mapper": mapper,
-           "masks": str(Path(masks).resolve()) if masks is not None else None,
-           "intrinsics": numbers(intrinsics), "prompt_intrinsics": numbers(prompt_intrinsics)}
+    out = {
+        "models": {k: v for k, v in c["models"].items() if k not in skip},
+        "detect": c["detect"] if masks is None else "(--masks given)",
+        "mapper": mapper,
+        "masks": str(Path(masks).resolve()) if masks is not None else None,
+        "intrinsics": numbers(intrinsics),
+        "prompt_intrinsics": numbers(prompt_intrinsics),
+    }
     if inputs is not None:
         out["inputs"] = inputs
     return json.loads(json.dumps(out, default=str))  # tuples as lists, as they read back
@@ -100,14 +119,17 @@ def resume_refusal(layout: OutputLayout, settings: dict) -> str:
     if not isinstance(old, dict):
         return f"{path} is damaged, so what its cached results were made with is unknown"
     inputs = input_differences(old.get("inputs"), settings.get("inputs"))
-    others = settings_differences({k: v for k, v in old.items() if k != "inputs"},
-                                   {k: v for k, v in settings.items() if k != "inputs"})
+    others = settings_differences(
+        {k: v for k, v in old.items() if k != "inputs"}, {k: v for k, v in settings.items() if k != "inputs"}
+    )
     diff = inputs + others
     if not diff:
         return ""
     what = " and ".join(w for w, d in (("other input images", inputs), ("other settings", others)) if d)
-    return (f"{layout.root} was made with {what} ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
-            f"its cached detections and matches belong to those")
+    return (
+        f"{layout.root} was made with {what} ({'; '.join(diff[:3])}{'; ...' if len(diff) > 3 else ''}); "
+        f"its cached detections and matches belong to those"
+    )
 
 
 def check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) -> None:
@@ -116,8 +138,9 @@ def check_cache_settings(layout: OutputLayout, settings: dict, resume: bool) -> 
     if resume:
         why = resume_refusal(layout, settings)
         if why:
-            raise ReconstructError(f"--resume: {why}: resume with the same inputs and settings, or start again with "
-                                   f"--overwrite", code=2)
+            raise ReconstructError(
+                f"--resume: {why}: resume with the same inputs and settings, or start again with --overwrite", code=2
+            )
     atomic_write_json(layout.cache / "settings.json", settings)
 
 

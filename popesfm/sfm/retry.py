@@ -2,6 +2,7 @@
 registered views (:func:`retry_pairs`), the new pairs join the correspondence graph and registration is
 tried again with the strict silhouette veto; repeated while views get added (``mapper.retry_rounds``).
 """
+
 from __future__ import annotations
 
 import json
@@ -24,8 +25,11 @@ def retry_pairs(run: RunState, failed: list[int], matched) -> list[tuple[int, in
     the most verified matches with; without such a partner, by descriptor similarity (else file order)."""
     mc = run.cfg.mapper
     rec = run.rec
-    reg = [i for i, v in enumerate(run.all) if v.status == "registered" and rec.exists_image(v.image_id)
-           and rec.image(v.image_id).has_pose]
+    reg = [
+        i
+        for i, v in enumerate(run.all)
+        if v.status == "registered" and rec.exists_image(v.image_id) and rec.image(v.image_id).has_pose
+    ]
     if not reg or mc.retry_neighbors <= 0:
         return []
     if rec.num_points3D() > 0:
@@ -41,14 +45,21 @@ def retry_pairs(run: RunState, failed: list[int], matched) -> list[tuple[int, in
         cand = [j for j in reg if not run.all[j].is_prompt and (min(f, j), max(f, j)) not in matched]
         if not cand:
             continue
-        partners = [(st.num_inliers, j) for j in reg for key in [(min(f, j), max(f, j))]
-                    if (st := run.pair_stats.get(key)) is not None and st.num_inliers >= mc.min_pair_inliers]
+        partners = [
+            (st.num_inliers, j)
+            for j in reg
+            for key in [(min(f, j), max(f, j))]
+            if (st := run.pair_stats.get(key)) is not None and st.num_inliers >= mc.min_pair_inliers
+        ]
         if partners:
             p = max(partners)[1]
             cand.sort(key=lambda j: -float(dirs[j] @ dirs[p]))
         elif (descs := run.descs) is not None:
-            cand.sort(key=lambda j: -float(descs[f] @ descs[j]) / max(
-                float(np.linalg.norm(descs[f]) * np.linalg.norm(descs[j])), 1e-12))
+            cand.sort(
+                key=lambda j: (
+                    -float(descs[f] @ descs[j]) / max(float(np.linalg.norm(descs[f]) * np.linalg.norm(descs[j])), 1e-12)
+                )
+            )
         else:
             cand.sort(key=lambda j: abs(j - f))
         for j in cand[: mc.retry_neighbors]:
@@ -99,8 +110,15 @@ def retry_failed(run: RunState, pair_matches: PairMatches, graph: PairGraph) -> 
         before = {v.name for v in run.views if v.status == "registered"}
         register_views(run, mc.retry_min_silhouette_agreement, defer=False)
         added = [v.name for v in run.views if v.status == "registered" and v.name not in before]
-        log_.append({"round": len(log_) + 1, "failed": [run.all[i].name for i in failed], "pairs": len(new),
-                     "registered": added, "seconds": round(time.time() - t, 2)})
+        log_.append(
+            {
+                "round": len(log_) + 1,
+                "failed": [run.all[i].name for i in failed],
+                "pairs": len(new),
+                "registered": added,
+                "seconds": round(time.time() - t, 2),
+            }
+        )
         if not added:
             break
         global_refine(run, opts, tri)

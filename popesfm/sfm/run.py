@@ -9,6 +9,7 @@ updates it.
 
 Poses in ``RunState.rec`` follow pycolmap: ``cam_from_world`` (OpenCV axes), the prompt camera at the identity.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -177,7 +178,12 @@ def bundle(run: RunState, image_ids: list[int] | None, stage: str) -> None:
         image_ids = [i for i in image_ids if i not in fixed]
     rep = bundle_adjust(run.rec, image_ids=image_ids, fixed_image_ids=fixed, config=cfg)
     run.report.setdefault("bundle", []).append(
-        {"stage": stage, "images": None if image_ids is None else len(image_ids),
-         "initial_rmse": round(float(rep.initial_rmse), 4), "final_rmse": round(float(rep.final_rmse), 4),
-         "seconds": round(float(rep.seconds), 3)})
+        {
+            "stage": stage,
+            "images": None if image_ids is None else len(image_ids),
+            "initial_rmse": round(float(rep.initial_rmse), 4),
+            "final_rmse": round(float(rep.final_rmse), 4),
+            "seconds": round(float(rep.seconds), 3),
+        }
+    )
     run.timed("bundle", t)

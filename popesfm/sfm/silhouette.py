@@ -5,6 +5,7 @@ silhouette is kept in ``cache/silhouettes/`` for the check only (matching keeps 
 
 ``cam_from_world``: 3x4, pycolmap convention (``X_cam = R X_world + t``); pixels in COLMAP's convention.
 """
+
 from __future__ import annotations
 
 import logging
@@ -112,8 +113,12 @@ def complete_mask(run: RunState, v: View, cam_from_world: np.ndarray, camera, mi
     if iou < 0.5:
         return None
     agree = silhouette_agreement(run, v, cam_from_world, camera, mask=new, projected=projected)
-    info = {"area_before": int(old_area), "area_after": int(new.sum()), "iou_with_projection": round(iou, 3),
-            "agreement_after": round(agree, 4)}
+    info = {
+        "area_before": int(old_area),
+        "area_after": int(new.sum()),
+        "iou_with_projection": round(iou, 3),
+        "agreement_after": round(agree, 4),
+    }
     if not (np.isfinite(agree) and agree >= min_agreement):
         return None
     f = silhouette_file(run, v)
@@ -122,8 +127,14 @@ def complete_mask(run: RunState, v: View, cam_from_world: np.ndarray, camera, mi
     return info
 
 
-def silhouette_agreement(run: RunState, v: View, cam_from_world: np.ndarray, camera,
-                          mask: np.ndarray | None = None, projected: tuple | None = None) -> float:
+def silhouette_agreement(
+    run: RunState,
+    v: View,
+    cam_from_world: np.ndarray,
+    camera,
+    mask: np.ndarray | None = None,
+    projected: tuple | None = None,
+) -> float:
     """Fraction of the model's 3-D points that, seen from ``cam_from_world``, lie in front of the camera and
     project inside the convex hull of ``v``'s object mask, dilated by 1 % of the image diagonal, among those
     that project into the image or lie behind the camera (nan without a mask or points).

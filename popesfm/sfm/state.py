@@ -23,6 +23,7 @@ Layout of ``OUT/`` (everything a later command needs; see docs/formats.md)::
 
 Poses in the model follow pycolmap: ``cam_from_world`` (Rigid3d, quaternion xyzw), OpenCV camera axes.
 """
+
 from __future__ import annotations
 
 import json
@@ -196,8 +197,11 @@ def read_cached_npz(path: Path) -> dict[str, np.ndarray] | None:
         with np.load(path, allow_pickle=False) as d:
             return {k: d[k] for k in d.files}
     except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as exc:
-        logging.getLogger("popesfm").warning("cache file %s is damaged (%s); computing it again", path,
-                                             str(exc).splitlines()[0] if str(exc) else type(exc).__name__)
+        logging.getLogger("popesfm").warning(
+            "cache file %s is damaged (%s); computing it again",
+            path,
+            str(exc).splitlines()[0] if str(exc) else type(exc).__name__,
+        )
         path.unlink(missing_ok=True)
         return None
 
@@ -220,8 +224,9 @@ def check_model_files(folder: Path) -> None:
     before pycolmap reads it: a garbage count field would have it allocate gigabytes first)."""
     bad = _damaged_model_file(Path(folder))
     if bad:
-        raise DamagedOutputError(f"{Path(folder) / bad} is damaged (truncated or not a COLMAP model file); start "
-                                 f"again with --overwrite")
+        raise DamagedOutputError(
+            f"{Path(folder) / bad} is damaged (truncated or not a COLMAP model file); start again with --overwrite"
+        )
 
 
 def load_output(out_dir: Path):
@@ -250,5 +255,6 @@ def read_model(folder: Path):
         return pycolmap.Reconstruction(str(folder))
     except (RuntimeError, ValueError) as exc:
         why = str(exc).splitlines()[0] if str(exc) else exc
-        raise DamagedOutputError(f"the model in {folder} cannot be read ({why}); start again with --overwrite"
-                                 ) from None
+        raise DamagedOutputError(
+            f"the model in {folder} cannot be read ({why}); start again with --overwrite"
+        ) from None

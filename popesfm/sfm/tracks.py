@@ -18,6 +18,7 @@ Coordinates: COLMAP pixels (top-left corner (0, 0), first pixel centre (0.5, 0.5
 is the mean of the keypoints that fell into its cell (``position="mean"``, default) or the cell centre
 (``"center"``); the mean may move by a fraction of a cell as matches arrive, the id never changes.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -148,4 +149,3 @@ class KeypointStore:
         if self.quantise == "snap":
             return self._anchor.copy()
         return (np.floor(self._anchor / self.cell_size) + 0.5) * self.cell_size
-

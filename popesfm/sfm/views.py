@@ -1,4 +1,5 @@
 """Per-view inputs of a reconstruction: file, size, camera, object mask and crop (lazy: no pixels kept)."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -40,8 +41,7 @@ class View:
 
         return load_mask(self.mask_path)
 
-    def crop(self, size: int, enlarge: float, image: np.ndarray | None = None,
-             mask: np.ndarray | None = None) -> Crop:
+    def crop(self, size: int, enlarge: float, image: np.ndarray | None = None, mask: np.ndarray | None = None) -> Crop:
         """The object crop used for matching (box enlarged, longer side ``size`` px), with its mask."""
         image = self.load() if image is None else image
         mask = self.load_mask() if mask is None else mask

@@ -30,6 +30,7 @@ Modules
 * :mod:`.bundle_problem` — :func:`make_synthetic_problem`, a bundle-adjustment problem with exact ground
   truth.
 """
+
 from .bundle_problem import make_synthetic_problem
 from .camera import intrinsics, look_at, orbit_camera, project
 from .files import cam_from_object, generate_scene, load_gt, load_mask

@@ -3,6 +3,7 @@
 Poses are pycolmap ``cam_from_world`` (``X_cam = R @ X_world + t``, OpenCV axes); pixels in the COLMAP
 convention.  The world frame is image 1's camera frame (image 1 has the identity pose, like the prompt).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -82,7 +83,9 @@ def make_synthetic_problem(
         az = 2 * np.pi * i / num_images + rng.uniform(-0.1, 0.1)
         el = np.radians(rng.uniform(-25, 35))
         c = radius * np.array([np.cos(el) * np.sin(az), -np.sin(el), -np.cos(el) * np.cos(az)])
-        poses.append(_look_at(c, rng.normal(scale=0.05, size=3), np.array([0.0, -1.0, 0.0]) + rng.normal(scale=0.05, size=3)))
+        poses.append(
+            _look_at(c, rng.normal(scale=0.05, size=3), np.array([0.0, -1.0, 0.0]) + rng.normal(scale=0.05, size=3))
+        )
     # re-express the world in camera 1's frame (image 1 = identity, like the prompt)
     r1, t1 = poses[0]
     pts = pts @ r1.T + t1
@@ -118,15 +121,19 @@ def make_synthetic_problem(
         for k, j in enumerate(vis.tolist()):
             tracks[j].append((iid, k))
         outliers.update((iid, int(k)) for k in out_idx.tolist())
-        gt.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid:04d}.png", keypoints=meas, camera_id=1, image_id=iid),
-                                        pycolmap.Rigid3d(pycolmap.Rotation3d(r), t))
+        gt.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{iid:04d}.png", keypoints=meas, camera_id=1, image_id=iid),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(r), t),
+        )
         if i == 0:
             rn, tn = r, t
         else:
             dr = pycolmap.Rotation3d(np.radians(rot_noise_deg) * rng.normal(size=3) / np.sqrt(3)).matrix()
             rn, tn = dr @ r, t + trans_noise * radius * rng.normal(size=3) / np.sqrt(3)
-        rec.add_image_with_trivial_frame(pycolmap.Image(name=f"{iid:04d}.png", keypoints=meas, camera_id=1, image_id=iid),
-                                         pycolmap.Rigid3d(pycolmap.Rotation3d(rn), tn))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=f"{iid:04d}.png", keypoints=meas, camera_id=1, image_id=iid),
+            pycolmap.Rigid3d(pycolmap.Rotation3d(rn), tn),
+        )
     for j, tr in enumerate(tracks):
         if len(tr) < 2:
             continue

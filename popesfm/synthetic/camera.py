@@ -4,6 +4,7 @@ Poses are ``cam_from_object`` (pycolmap's ``cam_from_world``): ``X_cam = R @ X_o
 axes (x right, y down, z forward).  Pixels and ``K`` use the COLMAP convention (top-left pixel centre at
 (0.5, 0.5)).
 """
+
 from __future__ import annotations
 
 import math
@@ -20,8 +21,9 @@ def intrinsics(width: int, height: int, focal_factor: float = 1.1) -> np.ndarray
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
 
 
-def look_at(center: Sequence[float] | np.ndarray, target: Sequence[float] | np.ndarray, roll_deg: float = 0.0
-            ) -> tuple[np.ndarray, np.ndarray]:
+def look_at(
+    center: Sequence[float] | np.ndarray, target: Sequence[float] | np.ndarray, roll_deg: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Pose of a camera at ``center`` looking at ``target`` with the object-frame +z up in the image.
 
     Returns ``(R, t)`` of ``cam_from_object`` (``X_cam = R @ X + t``, OpenCV axes); ``roll_deg`` rotates
@@ -44,9 +46,13 @@ def look_at(center: Sequence[float] | np.ndarray, target: Sequence[float] | np.n
     return R, -R @ c
 
 
-def orbit_camera(azimuth_deg: float, elevation_deg: float, radius: float,
-                 lookat: Sequence[float] = (0.0, 0.0, 0.0), roll_deg: float = 0.0
-                 ) -> tuple[np.ndarray, np.ndarray]:
+def orbit_camera(
+    azimuth_deg: float,
+    elevation_deg: float,
+    radius: float,
+    lookat: Sequence[float] = (0.0, 0.0, 0.0),
+    roll_deg: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
     """``cam_from_object`` (R, t) of a camera on a sphere around ``lookat``, looking at it.
 
     Azimuth is measured in the object's x-y plane from +x towards +y, elevation above that plane.

@@ -24,6 +24,7 @@ Files written by :func:`generate_scene` (and ``popesfm synth OUT``)::
 
 ``corners[k]`` has x from bbox_max when bit 0 of k is set, y when bit 1 is set, z when bit 2 is set.
 """
+
 from __future__ import annotations
 
 import json
@@ -49,9 +50,19 @@ CONVENTION = (
 )
 
 
-def _sample_view(scene: Scene, rng: np.random.Generator, az_deg: float, el_deg: float, radius: float,
-                 K: np.ndarray, width: int, height: int, min_visible: float, jitter: bool = True,
-                 max_el: float = 80.0):
+def _sample_view(
+    scene: Scene,
+    rng: np.random.Generator,
+    az_deg: float,
+    el_deg: float,
+    radius: float,
+    K: np.ndarray,
+    width: int,
+    height: int,
+    min_visible: float,
+    jitter: bool = True,
+    max_el: float = 80.0,
+):
     """Draw jittered poses around (az, el, radius) until the target is visible enough and inside the
     frame; returns (R, t, vis, sil, fraction)."""
     cfg = scene.config
@@ -75,19 +86,35 @@ def _sample_view(scene: Scene, rng: np.random.Generator, az_deg: float, el_deg: 
         border = sil[0].any() or sil[-1].any() or sil[:, 0].any() or sil[:, -1].any()
         if frac >= min_visible and not border and vis.sum() >= 64:
             return R, t, vis, sil, frac
-    raise RuntimeError(f"could not find a view near azimuth {az_deg:.1f}, elevation {el_deg:.1f} that "
-                       f"shows >= {min_visible:.0%} of the target; adjust the scene configuration")
+    raise RuntimeError(
+        f"could not find a view near azimuth {az_deg:.1f}, elevation {el_deg:.1f} that "
+        f"shows >= {min_visible:.0%} of the target; adjust the scene configuration"
+    )
 
 
-def _pose_entry(name: str, mask_name: str, width: int, height: int, K: np.ndarray, R: np.ndarray,
-                t: np.ndarray, vis: np.ndarray, sil: np.ndarray, frac: float) -> dict[str, Any]:
+def _pose_entry(
+    name: str,
+    mask_name: str,
+    width: int,
+    height: int,
+    K: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    vis: np.ndarray,
+    sil: np.ndarray,
+    frac: float,
+) -> dict[str, Any]:
     box, full_box = mask_box(vis), mask_box(sil)
     return {
-        "name": name, "width": int(width), "height": int(height), "K": np.asarray(K).tolist(),
+        "name": name,
+        "width": int(width),
+        "height": int(height),
+        "K": np.asarray(K).tolist(),
         "cam_from_object": {"R": np.asarray(R).tolist(), "t": np.asarray(t).reshape(3).tolist()},
         "camera_center": (-np.asarray(R).T @ np.asarray(t).reshape(3)).tolist(),
         # an empty mask is written as the box [0, 0, 0, 0]
-        "mask": mask_name, "box": [0, 0, 0, 0] if box is None else np.asarray(box, dtype=np.int64).tolist(),
+        "mask": mask_name,
+        "box": [0, 0, 0, 0] if box is None else np.asarray(box, dtype=np.int64).tolist(),
         "full_box": [0, 0, 0, 0] if full_box is None else np.asarray(full_box, dtype=np.int64).tolist(),
         "visible_fraction": float(frac),
     }
@@ -120,8 +147,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
     (out / "gt_masks").mkdir(parents=True, exist_ok=True)
 
 
-def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overwrite: bool = False
-                   ) -> dict[str, Any]:
+def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overwrite: bool = False) -> dict[str, Any]:
     """Render a scene and write ``OUT/images``, ``OUT/prompt.png``, ``OUT/gt_masks`` and ``OUT/gt.json``.
 
     Poses in the result are ``cam_from_object`` (``X_cam = R @ X_object + t``, OpenCV axes; the object
@@ -146,8 +172,9 @@ def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overw
         az = phase + 360.0 * i / n
         el = 0.5 * (el_lo + el_hi) + 0.5 * (el_hi - el_lo) * math.sin(4 * np.pi * i / n + el_phase)
         el = float(np.clip(el + rng.uniform(-3, 3), el_lo, el_hi))
-        R, t, vis, sil, frac = _sample_view(scene, rng, az, el, cfg.radius, K, W, H,
-                                            cfg.min_visible_fraction, max_el=max(el_hi, 75.0))
+        R, t, vis, sil, frac = _sample_view(
+            scene, rng, az, el, cfg.radius, K, W, H, cfg.min_visible_fraction, max_el=max(el_hi, 75.0)
+        )
         rgb, _, _ = scene.render(K, R, t, W, H)
         name = f"{i:0{digits}d}.png"
         _write_png(out / "images" / name, rgb)
@@ -155,8 +182,18 @@ def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overw
         images.append(_pose_entry(name, f"gt_masks/{name}", W, H, K, R, t, vis, sil, frac))
     # prompt: an extra view half-way between the first two image azimuths, tightly cropped
     pr = cfg.prompt_radius if cfg.prompt_radius is not None else 0.85 * cfg.radius
-    R, t, vis, sil, frac = _sample_view(scene, rng, phase + 180.0 / n, cfg.prompt_elevation_deg, pr, K,
-                                        W, H, cfg.prompt_min_visible_fraction, jitter=False)
+    R, t, vis, sil, frac = _sample_view(
+        scene,
+        rng,
+        phase + 180.0 / n,
+        cfg.prompt_elevation_deg,
+        pr,
+        K,
+        W,
+        H,
+        cfg.prompt_min_visible_fraction,
+        jitter=False,
+    )
     rgb, _, _ = scene.render(K, R, t, W, H)
     box = mask_box(vis)  # never empty: _sample_view returns views with >= 64 visible target pixels
     bx0, by0, bx1, by1 = [0, 0, 0, 0] if box is None else np.asarray(box, dtype=np.int64).tolist()
@@ -169,8 +206,7 @@ def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overw
     _write_png(out / "prompt.png", rgb[y0:y1, x0:x1])
     _write_png(out / "gt_masks" / "prompt.png", pvis.astype(np.uint8) * 255)
     prompt = _pose_entry("prompt.png", "gt_masks/prompt.png", x1 - x0, y1 - y0, Kp, R, t, pvis, psil, frac)
-    prompt.update({"source_box": [x0, y0, x1, y1], "source_width": W, "source_height": H,
-                   "source_K": K.tolist()})
+    prompt.update({"source_box": [x0, y0, x1, y1], "source_width": W, "source_height": H, "source_K": K.tolist()})
     gt = {
         "units": UNITS,
         "convention": CONVENTION,
@@ -178,8 +214,9 @@ def generate_scene(out_dir: str | Path, config: SceneConfig | None = None, overw
         "prompt": prompt,
         "object": scene.object_info(),
         "ground": {"z": scene.ground_z},
-        "distractors": [{"id": k + 1, "kind": s.kind, "vertices": s.vertices.tolist()}
-                        for k, s in enumerate(scene.solids) if k > 0],
+        "distractors": [
+            {"id": k + 1, "kind": s.kind, "vertices": s.vertices.tolist()} for k, s in enumerate(scene.solids) if k > 0
+        ],
         "config": asdict(cfg),
     }
     (out / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")

@@ -8,6 +8,7 @@ the ray of pixel (row i, column j) through (j + 0.5, i + 0.5), so projecting a 3
 exactly its continuous position in the rendered image.  Object ids in id maps: ``ID_SKY = -1``,
 ``ID_GROUND = 0``, ``ID_TARGET = 1``, distractors ``2, 3, ...``.
 """
+
 from __future__ import annotations
 
 import math
@@ -199,8 +200,7 @@ class Scene:
         if config.target_size is not None:
             size = np.asarray(config.target_size, dtype=np.float64)
         else:
-            size = np.array([rng_geo.uniform(0.8, 1.1), rng_geo.uniform(0.55, 0.85),
-                             rng_geo.uniform(0.5, 0.8)])
+            size = np.array([rng_geo.uniform(0.8, 1.1), rng_geo.uniform(0.55, 0.85), rng_geo.uniform(0.5, 0.8)])
         self.target_size = size
         self.bbox_min = -size / 2
         self.bbox_max = size / 2
@@ -220,14 +220,17 @@ class Scene:
                 ctr = (dist * math.cos(az), dist * math.sin(az), self.ground_z)
                 s = Solid(kind, _place(V, ctr, yaw), F)
                 ok = dist >= r_target + s.footprint_radius + 0.12 and all(
-                    np.linalg.norm(s.center[:2] - o.center[:2]) >= s.footprint_radius
-                    + o.footprint_radius + 0.1 for o in self.solids[1:])
+                    np.linalg.norm(s.center[:2] - o.center[:2]) >= s.footprint_radius + o.footprint_radius + 0.1
+                    for o in self.solids[1:]
+                )
                 if ok:
                     self.solids.append(s)
                     break
             else:  # pragma: no cover - only with extreme configs
-                raise RuntimeError("could not place the distractor objects without overlap; "
-                                   "widen distractor_distance or use fewer distractors")
+                raise RuntimeError(
+                    "could not place the distractor objects without overlap; "
+                    "widen distractor_distance or use fewer distractors"
+                )
         self._build_textures(rng_tex)
 
     # -------------------------------------------------------------------------------------- textures
@@ -238,8 +241,7 @@ class Scene:
         for si, s in enumerate(self.solids):
             for fk in range(len(s.faces)):
                 O, U, V, tw, th = s.face_frame(fk, cfg.texture_density)
-                photo = (target_photos[fk % len(target_photos)] if si == 0
-                         else str(rng.choice(DISTRACTOR_PHOTOS)))
+                photo = target_photos[fk % len(target_photos)] if si == 0 else str(rng.choice(DISTRACTOR_PHOTOS))
                 faces.append((si, fk, O, U, V, tw, th, face_texture(rng, photo, th, tw)))
         # shelf-pack the face textures into one atlas (offsets multiples of 2**MIP_LEVELS)
         q = 2**MIP_LEVELS
@@ -258,7 +260,7 @@ class Scene:
         atlas = np.zeros((atlas_h, atlas_w, 3), np.uint8)
         for i, f in enumerate(faces):
             ox, oy = offs[i]
-            atlas[oy:oy + f[6], ox:ox + f[5]] = f[7]
+            atlas[oy : oy + f[6], ox : ox + f[5]] = f[7]
         self.atlas = mip_pyramid(atlas, MIP_LEVELS)
         # per-face table
         self.face_base = np.cumsum([0] + [len(s.faces) for s in self.solids])[:-1]
@@ -305,8 +307,16 @@ class Scene:
             hit &= ~((den == 0) & (num < 0)).any(axis=1)
         return hit, s_enter, fk
 
-    def _trace(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int,
-               objects: Sequence[int] | None, ground: bool = True):
+    def _trace(
+        self,
+        K: np.ndarray,
+        R: np.ndarray,
+        t: np.ndarray,
+        width: int,
+        height: int,
+        objects: Sequence[int] | None,
+        ground: bool = True,
+    ):
         """Nearest hit at every pixel centre: (D rays (h, w, 3), C, depth, object id, face index).
 
         Each solid is only intersected with the rays of the bounding rectangle of its projected
@@ -324,7 +334,7 @@ class Scene:
             hit = dz < 0
             depth[hit] = (self.ground_z - C[2]) / dz[hit]
             oid[hit] = ID_GROUND
-        for si in (range(len(self.solids)) if objects is None else objects):
+        for si in range(len(self.solids)) if objects is None else objects:
             s = self.solids[si]
             Xc = s.vertices @ R.T + t
             if np.all(Xc[:, 2] > 1e-6):
@@ -361,7 +371,7 @@ class Scene:
             hit = D[:, 2] < 0
             depth[hit] = (self.ground_z - C[2]) / D[hit, 2]
             oid[hit] = ID_GROUND
-        for si in (range(len(self.solids)) if objects is None else objects):
+        for si in range(len(self.solids)) if objects is None else objects:
             hit, s_enter, fk = self._intersect(self.solids[si], C, D)
             better = hit & (s_enter < depth)
             depth[better] = s_enter[better]
@@ -370,8 +380,9 @@ class Scene:
         return depth, oid, fid
 
     # ---------------------------------------------------------------------------------------- shading
-    def _shade(self, D: np.ndarray, C: np.ndarray, depth: np.ndarray, oid: np.ndarray,
-               fid: np.ndarray, focal: float) -> np.ndarray:
+    def _shade(
+        self, D: np.ndarray, C: np.ndarray, depth: np.ndarray, oid: np.ndarray, fid: np.ndarray, focal: float
+    ) -> np.ndarray:
         """Colours (n, 3) float32 in [0, 255] of rays D (n, 3) with their hits (depth, oid, fid).
 
         ``focal`` (pixels) sets the mip level from each sample's footprint."""
@@ -415,8 +426,9 @@ class Scene:
         return out
 
     @staticmethod
-    def _trilinear(levels: list[np.ndarray], lam: np.ndarray, tu: np.ndarray, tv: np.ndarray,
-                   rect: np.ndarray | None, border: int) -> np.ndarray:
+    def _trilinear(
+        levels: list[np.ndarray], lam: np.ndarray, tu: np.ndarray, tv: np.ndarray, rect: np.ndarray | None, border: int
+    ) -> np.ndarray:
         """Mip-mapped bilinear lookup.  (tu, tv): corner-based texel coords at level 0, inside the face
         rectangle ``rect`` (offset x, offset y, width, height in the atlas) or tiled (rect None)."""
         top = len(levels) - 1
@@ -448,9 +460,18 @@ class Scene:
         return out
 
     # ----------------------------------------------------------------------------------------- public
-    def render(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int, *,
-               antialias: bool | None = None, objects: Sequence[int] | None = None,
-               ground: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(
+        self,
+        K: np.ndarray,
+        R: np.ndarray,
+        t: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        antialias: bool | None = None,
+        objects: Sequence[int] | None = None,
+        ground: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render a view of the scene.
 
         ``K`` (3x3, COLMAP pixel convention), ``(R, t)`` = ``cam_from_object`` (``X_cam = R @ X + t``,
@@ -487,15 +508,24 @@ class Scene:
         rgb = np.clip(col.reshape(height, width, 3) + 0.5, 0, 255).astype(np.uint8)
         return rgb, oid.astype(np.int32), depth.astype(np.float32)
 
-    def render_ids(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int, *,
-                   objects: Sequence[int] | None = None, ground: bool = True
-                   ) -> tuple[np.ndarray, np.ndarray]:
+    def render_ids(
+        self,
+        K: np.ndarray,
+        R: np.ndarray,
+        t: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        objects: Sequence[int] | None = None,
+        ground: bool = True,
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Only the geometry of :meth:`render`: ``(ids int32, depth float32)`` at pixel centres."""
         _, _, depth, oid, _ = self._trace(K, R, t, width, height, objects, ground)
         return oid.astype(np.int32), depth.astype(np.float32)
 
-    def visibility(self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int
-                   ) -> tuple[np.ndarray, np.ndarray, float]:
+    def visibility(
+        self, K: np.ndarray, R: np.ndarray, t: np.ndarray, width: int, height: int
+    ) -> tuple[np.ndarray, np.ndarray, float]:
         """(visible target mask, unoccluded target silhouette, visible fraction) for a view
         (``cam_from_object`` R, t)."""
         ids, _ = self.render_ids(K, R, t, width, height)
@@ -509,17 +539,23 @@ class Scene:
     def corners(self) -> np.ndarray:
         """(8, 3) target box corners; bit 0 / 1 / 2 of the index selects bbox_max for x / y / z."""
         lo, hi = self.bbox_min, self.bbox_max
-        return np.array([[hi[0] if k & 1 else lo[0], hi[1] if k & 2 else lo[1], hi[2] if k & 4 else lo[2]]
-                         for k in range(8)])
+        return np.array(
+            [[hi[0] if k & 1 else lo[0], hi[1] if k & 2 else lo[1], hi[2] if k & 4 else lo[2]] for k in range(8)]
+        )
 
     @property
     def diameter(self) -> float:
         return float(np.linalg.norm(self.bbox_max - self.bbox_min))
 
     def object_info(self) -> dict[str, Any]:
-        return {"kind": "box", "bbox_min": self.bbox_min.tolist(), "bbox_max": self.bbox_max.tolist(),
-                "size": self.target_size.tolist(), "corners": self.corners.tolist(),
-                "diameter": self.diameter}
+        return {
+            "kind": "box",
+            "bbox_min": self.bbox_min.tolist(),
+            "bbox_max": self.bbox_max.tolist(),
+            "size": self.target_size.tolist(),
+            "corners": self.corners.tolist(),
+            "diameter": self.diameter,
+        }
 
 
 def make_scene(config: SceneConfig | None = None) -> Scene:

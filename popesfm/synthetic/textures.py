@@ -3,6 +3,7 @@ texture for the object faces, a tileable ground texture, a sky panorama, and the
 
 Every texture is drawn from the ``numpy.random.Generator`` passed in, so a scene's seed fixes it.
 """
+
 from __future__ import annotations
 
 from functools import cache
@@ -19,11 +20,24 @@ DISTRACTOR_PHOTOS = ("retina", "hubble_deep_field", "camera", "coins", "text", "
 _GROUND_PHOTOS = ("gravel", "grass", "brick")
 
 _PHOTO_FILES = {
-    "astronaut": "astronaut.png", "coffee": "coffee.png", "chelsea": "chelsea.png", "rocket": "rocket.jpg",
-    "immunohistochemistry": "ihc.png", "motorcycle": "motorcycle_left.png", "retina": "retina.jpg",
-    "hubble_deep_field": "hubble_deep_field.jpg", "camera": "camera.png", "coins": "coins.png",
-    "moon": "moon.png", "text": "text.png", "page": "page.png", "cell": "cell.png",
-    "clock": "clock_motion.png", "gravel": "gravel.png", "grass": "grass.png", "brick": "brick.png",
+    "astronaut": "astronaut.png",
+    "coffee": "coffee.png",
+    "chelsea": "chelsea.png",
+    "rocket": "rocket.jpg",
+    "immunohistochemistry": "ihc.png",
+    "motorcycle": "motorcycle_left.png",
+    "retina": "retina.jpg",
+    "hubble_deep_field": "hubble_deep_field.jpg",
+    "camera": "camera.png",
+    "coins": "coins.png",
+    "moon": "moon.png",
+    "text": "text.png",
+    "page": "page.png",
+    "cell": "cell.png",
+    "clock": "clock_motion.png",
+    "gravel": "gravel.png",
+    "grass": "grass.png",
+    "brick": "brick.png",
 }
 
 
@@ -53,8 +67,9 @@ def _photo(name: str) -> np.ndarray:
     return img
 
 
-def _noise(rng: np.random.Generator, h: int, w: int, ch: int = 3, octaves: int = 6,
-           base: int = 3, persistence: float = 0.6) -> np.ndarray:
+def _noise(
+    rng: np.random.Generator, h: int, w: int, ch: int = 3, octaves: int = 6, base: int = 3, persistence: float = 0.6
+) -> np.ndarray:
     """Multi-octave value noise, zero mean / unit std per channel, float32 (h, w, ch)."""
     out = np.zeros((h, w, ch), np.float32)
     amp = 1.0
@@ -72,8 +87,7 @@ def _noise(rng: np.random.Generator, h: int, w: int, ch: int = 3, octaves: int =
     return out
 
 
-def _draw_marks(rng: np.random.Generator, img: np.ndarray, n: int, margin: int = 0,
-                saturation: float = 1.0) -> None:
+def _draw_marks(rng: np.random.Generator, img: np.ndarray, n: int, margin: int = 0, saturation: float = 1.0) -> None:
     """Draw random antialiased circles, rectangles and polylines (corner-rich structure) in place."""
     h, w = img.shape[:2]
     s = min(h, w)
@@ -123,8 +137,7 @@ def _colourise(rng: np.random.Generator, g: np.ndarray) -> np.ndarray:
     return (c0 * (h * h) + c1 * (2.0 * g * h) + c2 * (g * g)).astype(np.float32)
 
 
-def _photo_crop(rng: np.random.Generator, name: str, h: int, w: int, colourise: bool = True
-                ) -> np.ndarray:
+def _photo_crop(rng: np.random.Generator, name: str, h: int, w: int, colourise: bool = True) -> np.ndarray:
     """A random crop (random 90° rotation / flip) of a sample photo resized to (h, w, 3) float32
     (grey photos are colourised with a random ramp, or kept (h, w) grey when ``colourise`` is False)."""
     img = _photo(name)
@@ -140,7 +153,7 @@ def _photo_crop(rng: np.random.Generator, name: str, h: int, w: int, colourise: 
     cw = ch * aspect
     y0 = rng.uniform(0, H - ch)
     x0 = rng.uniform(0, W - cw)
-    crop = np.ascontiguousarray(img[int(y0):int(y0 + ch), int(x0):int(x0 + cw)])
+    crop = np.ascontiguousarray(img[int(y0) : int(y0 + ch), int(x0) : int(x0 + cw)])
     crop = cv2.resize(crop, (w, h), interpolation=cv2.INTER_AREA)
     if crop.ndim == 2 and colourise:
         crop = _colourise(rng, crop)
@@ -162,8 +175,7 @@ def face_texture(rng: np.random.Generator, photo: str, h: int, w: int) -> np.nda
     return np.clip(tex * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def _periodic_noise(rng: np.random.Generator, n: int, ch: int, beta: float, fmin: float = 1.0
-                    ) -> np.ndarray:
+def _periodic_noise(rng: np.random.Generator, n: int, ch: int, beta: float, fmin: float = 1.0) -> np.ndarray:
     """Periodic (tileable) 1/f^beta noise, (n, n, ch) float32, zero mean, unit std."""
     fy = np.fft.fftfreq(n)[:, None] * n
     fx = np.fft.rfftfreq(n)[None, :] * n
@@ -186,15 +198,18 @@ def ground_texture(rng: np.random.Generator, n: int = 1024) -> np.ndarray:
     wts = rng.dirichlet(np.ones(len(layers)))
     base = np.asarray(sum(float(wt) * layer for wt, layer in zip(wts, layers)))
     base = (base - base.mean()) / (base.std() + 1e-6)
-    tile = np.concatenate([np.concatenate([base, base[:, ::-1]], 1),
-                           np.concatenate([base[::-1], base[::-1, ::-1]], 1)], 0)[..., None]
+    tile = np.concatenate(
+        [np.concatenate([base, base[:, ::-1]], 1), np.concatenate([base[::-1], base[::-1, ::-1]], 1)], 0
+    )[..., None]
     small = _periodic_noise(rng, 256, 3, beta=1.0)
     pad = 8
-    big = cv2.resize(np.pad(small, ((pad, pad), (pad, pad), (0, 0)), mode="wrap"),
-                     ((256 + 2 * pad) * n // 256, (256 + 2 * pad) * n // 256),
-                     interpolation=cv2.INTER_CUBIC)
+    big = cv2.resize(
+        np.pad(small, ((pad, pad), (pad, pad), (0, 0)), mode="wrap"),
+        ((256 + 2 * pad) * n // 256, (256 + 2 * pad) * n // 256),
+        interpolation=cv2.INTER_CUBIC,
+    )
     o = pad * n // 256
-    big = big[o:o + n, o:o + n]
+    big = big[o : o + n, o : o + n]
     # earthy base colour; photo detail as luminance, periodic noise as luminance + mild colour
     colour = rng.uniform([0.36, 0.31, 0.22], [0.55, 0.50, 0.42]).astype(np.float32)
     tint = rng.normal(0.0, 1.0, (3, 3)).astype(np.float32) * 0.025
@@ -221,8 +236,7 @@ def mip_pyramid(img: np.ndarray, levels: int) -> list[np.ndarray]:
         prev = out[-1]
         if prev.shape[0] < 2 or prev.shape[1] < 2:
             break
-        out.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2),
-                              interpolation=cv2.INTER_AREA))
+        out.append(cv2.resize(prev, (prev.shape[1] // 2, prev.shape[0] // 2), interpolation=cv2.INTER_AREA))
     return out
 
 
@@ -235,6 +249,5 @@ def bilinear_lookup(img: np.ndarray, x: np.ndarray, y: np.ndarray, border: int) 
     my = np.zeros(rows * cols, np.float32)
     mx[:n] = x
     my[:n] = y
-    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=border)
+    out = cv2.remap(img, mx.reshape(rows, cols), my.reshape(rows, cols), cv2.INTER_LINEAR, borderMode=border)
     return out.reshape(rows * cols, -1)[:n].astype(np.float32)

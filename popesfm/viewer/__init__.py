@@ -6,12 +6,22 @@
 * :mod:`~popesfm.viewer.serve`: :func:`view_output`, an output folder served from disk (``popesfm view``);
 * :mod:`~popesfm.viewer.access`: which browser pages may talk to the viewer, which files it opens.
 """
+
 from __future__ import annotations
 
 from .live import LiveViewer
-from .scene import (CameraView, SceneSnapshot, ViewerConfig, camera_views_from_reconstruction, filter_points,
-                    overlay_mask, points_from_reconstruction, snapshot_from_reconstruction, world_from_cam,
-                    wxyz_from_matrix)
+from .scene import (
+    CameraView,
+    SceneSnapshot,
+    ViewerConfig,
+    camera_views_from_reconstruction,
+    filter_points,
+    overlay_mask,
+    points_from_reconstruction,
+    snapshot_from_reconstruction,
+    world_from_cam,
+    wxyz_from_matrix,
+)
 from .serve import view_output
 
 __all__ = [

@@ -19,6 +19,7 @@ Refused requests get ``403 Forbidden``. viser has no hook for this, so :func:`gu
 Files: :func:`view_image_path` resolves a view's name to an image file of the images folder (or the prompt
 image the run was given), never anything else, whatever the report says.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -87,9 +88,12 @@ def _guard(bind_host: str, inner: Callable[..., Any] | None) -> Callable[..., An
         why = refusal(bind_host, request.headers.get("Host"), request.headers.get("Origin"))
         if why:
             body = f"popesfm viewer: refused ({why})\n".encode()
-            return Response(http.HTTPStatus.FORBIDDEN, "Forbidden",
-                            Headers({"Content-Type": "text/plain; charset=utf-8",
-                                     "Content-Length": str(len(body))}), body)
+            return Response(
+                http.HTTPStatus.FORBIDDEN,
+                "Forbidden",
+                Headers({"Content-Type": "text/plain; charset=utf-8", "Content-Length": str(len(body))}),
+                body,
+            )
         return inner(connection, request) if inner is not None else None
 
     return process_request

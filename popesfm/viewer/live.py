@@ -17,6 +17,7 @@ connect later.
 
 Poses: pycolmap ``cam_from_world`` (OpenCV axes), drawn as :mod:`popesfm.viewer.scene` converts them.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -24,17 +25,35 @@ import io
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
 from ..sfm.observer import ReconstructionObserver
 from .access import guarded_serve, is_loopback, network_addresses, view_image_path
-from .scene import (CAMERA_COLOR, CURRENT_COLOR, PROMPT_COLOR, CameraView, ModelCopy, SceneSnapshot,
-                    ViewerConfig, digest_report, downscale, filter_points, initial_camera, load_mask, load_rgb,
-                    overlay_mask, safe_name, scene_scale, subsample_view, view_label)
+from .scene import (
+    CAMERA_COLOR,
+    CURRENT_COLOR,
+    PROMPT_COLOR,
+    CameraView,
+    ModelCopy,
+    SceneSnapshot,
+    ViewerConfig,
+    digest_report,
+    downscale,
+    filter_points,
+    initial_camera,
+    load_mask,
+    load_rgb,
+    overlay_mask,
+    safe_name,
+    scene_scale,
+    subsample_view,
+    view_label,
+)
 
 __all__ = ["LiveViewer"]
 
@@ -66,9 +85,15 @@ class LiveViewer(ReconstructionObserver):
     view list show a view's stored mask (``OUT/masks``) when it is clicked.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig | None = None,
-                 out_dir: str | Path | None = None, verbose: bool = True,
-                 print_fn: Callable[[str], None] | None = None):
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        config: ViewerConfig | None = None,
+        out_dir: str | Path | None = None,
+        verbose: bool = True,
+        print_fn: Callable[[str], None] | None = None,
+    ):
         import viser
 
         self.config = config or ViewerConfig()
@@ -141,8 +166,10 @@ class LiveViewer(ReconstructionObserver):
             where = f"on every interface ({urls or 'no other address found'})"
         else:
             where = f"at {self.url}"
-        self._print(f"warning: the viewer is reachable from the network {where}: anyone who can reach this "
-                    f"machine can see the reconstruction and its images")
+        self._print(
+            f"warning: the viewer is reachable from the network {where}: anyone who can reach this "
+            f"machine can see the reconstruction and its images"
+        )
 
     # ----------------------------------------------------------------------------------------- observer API --
     def on_start(self, view_names: list[str], prompt_name: str) -> None:
@@ -153,11 +180,16 @@ class LiveViewer(ReconstructionObserver):
         self._wake.set()
         self._account(t0, captured=False)
 
-    def on_stage(self, view_name: str, stage: str, image: np.ndarray | None = None,
-                 mask: np.ndarray | None = None) -> None:
+    def on_stage(
+        self, view_name: str, stage: str, image: np.ndarray | None = None, mask: np.ndarray | None = None
+    ) -> None:
         t0 = time.perf_counter()
-        st = _Stage(str(view_name), str(stage), subsample_view(image, self.config.panel_px),
-                    subsample_view(mask, self.config.panel_px))
+        st = _Stage(
+            str(view_name),
+            str(stage),
+            subsample_view(image, self.config.panel_px),
+            subsample_view(mask, self.config.panel_px),
+        )
         with self._lock:
             if st.image is None and self._pending_stage is not None and self._pending_stage.view_name == st.view_name:
                 st.image, st.mask = self._pending_stage.image, self._pending_stage.mask
@@ -213,8 +245,9 @@ class LiveViewer(ReconstructionObserver):
     def show_view(self, name: str, image: np.ndarray | None, mask: np.ndarray | None, stage: str = "") -> None:
         """Show ``image`` (RGB uint8) with ``mask`` (bool) overlaid in the current-view panel (any thread)."""
         with self._lock:
-            self._pending_stage = _Stage(name, stage, subsample_view(image, self.config.panel_px),
-                                         subsample_view(mask, self.config.panel_px))
+            self._pending_stage = _Stage(
+                name, stage, subsample_view(image, self.config.panel_px), subsample_view(mask, self.config.panel_px)
+            )
         self._wake.set()
 
     def wait_until_idle(self, timeout: float = 10.0) -> bool:
@@ -222,9 +255,14 @@ class LiveViewer(ReconstructionObserver):
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             with self._lock:
-                busy = (self._pending_capture is not None or self._pending_snapshot is not None
-                        or self._pending_stage is not None or self._pending_report is not None
-                        or self._view_names_pending is not None or self._busy)
+                busy = (
+                    self._pending_capture is not None
+                    or self._pending_snapshot is not None
+                    or self._pending_stage is not None
+                    or self._pending_report is not None
+                    or self._view_names_pending is not None
+                    or self._busy
+                )
             if not busy:
                 return True
             time.sleep(0.02)
@@ -277,7 +315,7 @@ class LiveViewer(ReconstructionObserver):
         except Exception:  # pragma: no cover - already stopped
             pass
 
-    def __enter__(self) -> "LiveViewer":
+    def __enter__(self) -> LiveViewer:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -467,8 +505,14 @@ class LiveViewer(ReconstructionObserver):
             xyz, rgb = xyz[np.sort(idx)], rgb[np.sort(idx)]
         size = float(self._scale["point"] * self._point_size.value)
         self._points_handle = self.server.scene.add_point_cloud(
-            "/points", points=np.ascontiguousarray(xyz, np.float32), colors=np.ascontiguousarray(rgb, np.uint8),
-            point_size=size, point_shape="rounded", precision="float32", point_shading="flat")
+            "/points",
+            points=np.ascontiguousarray(xyz, np.float32),
+            colors=np.ascontiguousarray(rgb, np.uint8),
+            point_size=size,
+            point_shape="rounded",
+            precision="float32",
+            point_shading="flat",
+        )
         note = ""
         if (int(self._min_track.value) > 2 or float(self._max_err.value) > 0) and not snap.has_attributes:
             note = " (filters apply from the next update)"
@@ -495,22 +539,37 @@ class LiveViewer(ReconstructionObserver):
         for cam in snap.cameras:
             seen.add(cam.name)
             self._camera_by_name[cam.name] = cam
-            color = PROMPT_COLOR if cam.name == self._prompt_name else (
-                CURRENT_COLOR if cam.name == current else CAMERA_COLOR)
+            color = (
+                PROMPT_COLOR
+                if cam.name == self._prompt_name
+                else (CURRENT_COLOR if cam.name == current else CAMERA_COLOR)
+            )
             image = self._thumbnail(cam.name) if thumbs else None
             h = self._frustums.get(cam.name)
             key = (color, image is not None, show)
             if h is None or self._frustum_keys.get(cam.name) != key:
                 h = self.server.scene.add_camera_frustum(
-                    f"/cameras/{safe_name(cam.name)}", fov=float(cam.fov_y), aspect=float(cam.aspect),
-                    scale=float(self._scale["frustum"]), thickness=2.0 if color != CAMERA_COLOR else 1.5,
-                    thickness_units="screen", color=color, image=image, format="jpeg", jpeg_quality=80,
-                    wxyz=cam.wxyz, position=cam.center, visible=show)
+                    f"/cameras/{safe_name(cam.name)}",
+                    fov=float(cam.fov_y),
+                    aspect=float(cam.aspect),
+                    scale=float(self._scale["frustum"]),
+                    thickness=2.0 if color != CAMERA_COLOR else 1.5,
+                    thickness_units="screen",
+                    color=color,
+                    image=image,
+                    format="jpeg",
+                    jpeg_quality=80,
+                    wxyz=cam.wxyz,
+                    position=cam.center,
+                    visible=show,
+                )
                 self._frustum_keys[cam.name] = key
                 h.on_click(lambda event, n=cam.name: self._on_view_clicked(n, event.client))
                 self._frustums[cam.name] = h
-            elif not (np.array_equal(self._frustum_poses[cam.name][0], cam.R_world_cam)
-                      and np.array_equal(self._frustum_poses[cam.name][1], cam.center)):
+            elif not (
+                np.array_equal(self._frustum_poses[cam.name][0], cam.R_world_cam)
+                and np.array_equal(self._frustum_poses[cam.name][1], cam.center)
+            ):
                 h.wxyz = cam.wxyz
                 h.position = cam.center
             self._frustum_poses[cam.name] = (cam.R_world_cam, cam.center)
@@ -543,8 +602,9 @@ class LiveViewer(ReconstructionObserver):
         if self._current is not None and not rep.get("finished") and not self._finished:
             stage = f" · {self._current.stage}" + (f" `{self._current.view_name}`" if self._current.view_name else "")
         state = "finished" if (rep.get("finished") or self._finished) else "running"
-        self._progress_md.content = (f"**{registered} / {total} views registered**, {failed} failed · "
-                                     f"{npts:,} points · {state}{stage}")
+        self._progress_md.content = (
+            f"**{registered} / {total} views registered**, {failed} failed · {npts:,} points · {state}{stage}"
+        )
         self._progress_bar.value = 100.0 * registered / total if total else 0.0
 
     def _all_view_names(self) -> list[str]:

@@ -6,6 +6,7 @@ Pose convention: the model's poses are pycolmap ``cam_from_world`` (OpenCV camer
 z forward).  viser draws frustums from ``world_from_camera`` with the same OpenCV camera axes and wxyz
 quaternions; the conversion is :func:`world_from_cam`, quaternions via scipy.
 """
+
 from __future__ import annotations
 
 import math
@@ -102,9 +103,19 @@ def camera_views_from_reconstruction(rec: Any) -> list[CameraView]:
         K = np.asarray(cam.calibration_matrix())
         h, w = int(cam.height), int(cam.width)
         fy = float(K[1, 1]) if K[1, 1] > 0 else float(max(w, h))
-        views.append(CameraView(name=image.name, R_world_cam=R, center=c, fov_y=2.0 * math.atan2(h / 2.0, fy),
-                                aspect=w / max(h, 1), width=w, height=h))
+        views.append(
+            CameraView(
+                name=image.name,
+                R_world_cam=R,
+                center=c,
+                fov_y=2.0 * math.atan2(h / 2.0, fy),
+                aspect=w / max(h, 1),
+                width=w,
+                height=h,
+            )
+        )
     return views
+
 
 def points_from_reconstruction(rec: Any, with_attributes: bool = True) -> dict[str, np.ndarray]:
     """The 3-D points of ``rec`` as arrays: ``xyz`` (N, 3) float32, ``rgb`` (N, 3) uint8 and, with
@@ -135,8 +146,13 @@ def points_from_reconstruction(rec: Any, with_attributes: bool = True) -> dict[s
 def snapshot_from_reconstruction(rec: Any, with_attributes: bool = True) -> SceneSnapshot:
     """A :class:`SceneSnapshot` of ``rec`` (a ``pycolmap.Reconstruction``, poses cam_from_world)."""
     pts = points_from_reconstruction(rec, with_attributes=with_attributes)
-    return SceneSnapshot(xyz=pts["xyz"], rgb=pts["rgb"], cameras=camera_views_from_reconstruction(rec),
-                         track_length=pts.get("track_length"), error=pts.get("error"))
+    return SceneSnapshot(
+        xyz=pts["xyz"],
+        rgb=pts["rgb"],
+        cameras=camera_views_from_reconstruction(rec),
+        track_length=pts.get("track_length"),
+        error=pts.get("error"),
+    )
 
 
 @dataclass
@@ -154,14 +170,23 @@ class ModelCopy:
     def of(cls, rec: Any, report: dict | None, with_attributes: bool) -> ModelCopy:
         import pycolmap
 
-        return cls(cameras=camera_views_from_reconstruction(rec), report=digest_report(report),
-                   rec_copy=pycolmap.Reconstruction(rec), with_attributes=with_attributes)
+        return cls(
+            cameras=camera_views_from_reconstruction(rec),
+            report=digest_report(report),
+            rec_copy=pycolmap.Reconstruction(rec),
+            with_attributes=with_attributes,
+        )
 
     def to_snapshot(self) -> SceneSnapshot:
         pts = points_from_reconstruction(self.rec_copy, with_attributes=self.with_attributes)
         self.rec_copy = None  # the copy is read once; free it now
-        return SceneSnapshot(xyz=pts["xyz"], rgb=pts["rgb"], cameras=self.cameras,
-                             track_length=pts.get("track_length"), error=pts.get("error"))
+        return SceneSnapshot(
+            xyz=pts["xyz"],
+            rgb=pts["rgb"],
+            cameras=self.cameras,
+            track_length=pts.get("track_length"),
+            error=pts.get("error"),
+        )
 
 
 def filter_points(snapshot: SceneSnapshot, min_track_length: int = 0, max_error: float = 0.0) -> np.ndarray:
@@ -175,8 +200,9 @@ def filter_points(snapshot: SceneSnapshot, min_track_length: int = 0, max_error:
     return keep
 
 
-def overlay_mask(image: np.ndarray, mask: np.ndarray | None, color: tuple[int, int, int] = MASK_COLOR,
-                 alpha: float = 0.45) -> np.ndarray:
+def overlay_mask(
+    image: np.ndarray, mask: np.ndarray | None, color: tuple[int, int, int] = MASK_COLOR, alpha: float = 0.45
+) -> np.ndarray:
     """``image`` (H, W, 3) uint8 with ``mask`` (H, W) bool blended in ``color`` and its outline drawn."""
     import cv2
 
@@ -237,12 +263,23 @@ def load_mask(path: Path) -> np.ndarray | None:
 def digest_report(report: dict | None) -> dict:
     """The few report fields the viewer shows, copied (the mapper keeps mutating its dict)."""
     report = report or {}
-    views = [{"name": str(v.get("name", "")), "status": str(v.get("status", "pending")),
-              "reason": str(v.get("reason") or ""), "num_inliers": v.get("num_inliers")}
-             for v in report.get("views", []) or []]
+    views = [
+        {
+            "name": str(v.get("name", "")),
+            "status": str(v.get("status", "pending")),
+            "reason": str(v.get("reason") or ""),
+            "num_inliers": v.get("num_inliers"),
+        }
+        for v in report.get("views", []) or []
+    ]
     prompt = dict(report.get("prompt") or {})
-    return {"images_dir": report.get("images_dir"), "prompt": prompt, "views": views,
-            "totals": dict(report.get("totals") or {}), "finished": bool(report.get("finished", False))}
+    return {
+        "images_dir": report.get("images_dir"),
+        "prompt": prompt,
+        "views": views,
+        "totals": dict(report.get("totals") or {}),
+        "finished": bool(report.get("finished", False)),
+    }
 
 
 def scene_scale(snapshot: SceneSnapshot, config: ViewerConfig) -> dict[str, Any] | None:
@@ -261,14 +298,17 @@ def scene_scale(snapshot: SceneSnapshot, config: ViewerConfig) -> dict[str, Any]
     distance = float(np.median(dists)) if dists else 3.0 * radius
     distance = max(distance, 1e-6)
     return {
-        "centre": centre, "radius": radius, "distance": distance,
+        "centre": centre,
+        "radius": radius,
+        "distance": distance,
         "frustum": config.frustum_scale or 0.07 * distance,
         "point": config.point_size or radius / 80.0,
     }
 
 
-def initial_camera(cameras: list[CameraView], prompt_name: str | None,
-                   scale: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def initial_camera(
+    cameras: list[CameraView], prompt_name: str | None, scale: dict[str, Any]
+) -> tuple[np.ndarray, np.ndarray]:
     """(up direction, position) of the browser's first camera, which looks at ``scale["centre"]``.
 
     Up is the cameras' mean -y axis (OpenCV: y down); the position is beside the prompt camera (the first

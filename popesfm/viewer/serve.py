@@ -3,6 +3,7 @@
 The folder (layout: :mod:`popesfm.sfm.state`) may be written by another process right now; an unfinished one
 is re-read every ``poll_s`` seconds when its report or model files change, so it is seen growing.
 """
+
 from __future__ import annotations
 
 import threading
@@ -40,8 +41,14 @@ def _load_for_view(out_dir: Path) -> tuple[SceneSnapshot | None, dict]:
     return snapshot_from_reconstruction(rec, with_attributes=True), report
 
 
-def view_output(out_dir: str | Path, host: str = "127.0.0.1", port: int = 8080, config: ViewerConfig | None = None,
-                block: bool = True, verbose: bool = True) -> LiveViewer:
+def view_output(
+    out_dir: str | Path,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    config: ViewerConfig | None = None,
+    block: bool = True,
+    verbose: bool = True,
+) -> LiveViewer:
     """Serve the output folder ``out_dir`` in the browser (``popesfm view``).
 
     Raises ``FileNotFoundError`` (one-line message) when ``out_dir`` is not a popesfm output.  While

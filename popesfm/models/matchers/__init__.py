@@ -66,6 +66,7 @@ file raises :class:`~popesfm.models.weights.MissingWeightsError`.  Models load l
 ``torch.inference_mode()``; on CUDA with ``ModelConfig.half`` the DISK, ALIKED, LightGlue and LoFTR networks
 run under float16 autocast (XFeat stays in float32).
 """
+
 from .base import (
     BackendInfo,
     BaseMatcher,

@@ -3,12 +3,14 @@ static defaults (:class:`BackendInfo`), the network cache, resizing / masks / in
 :class:`BaseMatcher`, which does the resizing, masking and coordinate mapping around a backend's
 ``_match_resized`` (conventions: :mod:`popesfm.models.matchers`).
 """
+
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -100,8 +102,9 @@ def _scaled_size(w: int, h: int, max_size: int, min_size: int) -> tuple[int, int
     return max(1, int(round(w * s))), max(1, int(round(h * s)))
 
 
-def resize_for_matching(image: np.ndarray, max_size: int, min_size: int, divisor: int = 1
-                        ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+def resize_for_matching(
+    image: np.ndarray, max_size: int, min_size: int, divisor: int = 1
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Scale ``image`` (one factor for both axes) so its longest side is in [min_size, max_size], then pad it
     at the right and bottom (replicating the border) to multiples of ``divisor``.
 
@@ -121,8 +124,9 @@ def resize_for_matching(image: np.ndarray, max_size: int, min_size: int, divisor
     return image, np.array([nw / w, nh / h]), (nw, nh)
 
 
-def prepare_mask(mask: np.ndarray | None, valid_wh: tuple[int, int], padded_shape: tuple[int, ...]
-                  ) -> np.ndarray | None:
+def prepare_mask(
+    mask: np.ndarray | None, valid_wh: tuple[int, int], padded_shape: tuple[int, ...]
+) -> np.ndarray | None:
     """The user mask scaled to ``valid_wh`` and padded with False; None when there is neither mask nor padding."""
     ph, pw = padded_shape[:2]
     if mask is None and (pw, ph) == tuple(valid_wh):
@@ -231,10 +235,10 @@ class BaseMatcher:
         self.half = bool(half) and info.half and device.startswith("cuda")
         self.allow_download = allow_download
         self.max_keypoints = cfg.max_keypoints if cfg.max_keypoints is not None else info.max_keypoints
-        self.filter_threshold = (cfg.filter_threshold if cfg.filter_threshold is not None
-                                 else info.filter_threshold)
-        self.detection_threshold = (cfg.detection_threshold if cfg.detection_threshold is not None
-                                    else info.detection_threshold)
+        self.filter_threshold = cfg.filter_threshold if cfg.filter_threshold is not None else info.filter_threshold
+        self.detection_threshold = (
+            cfg.detection_threshold if cfg.detection_threshold is not None else info.detection_threshold
+        )
         # Resolve weights now: a missing file fails at build time, with the one-line MissingWeightsError.
         self.weight_paths = {k: _weights.resolve(k, allow_download=allow_download) for k in info.weights}
         # Per-image features of the sparse backends, keyed by the pixels and the mask (LRU): an image matched
@@ -267,7 +271,7 @@ class BaseMatcher:
             image = image.copy()
         t = torch.from_numpy(image).to(self.device).permute(2, 0, 1)[None].float() / 255.0
         if gray:
-            t = (0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3])
+            t = 0.299 * t[:, 0:1] + 0.587 * t[:, 1:2] + 0.114 * t[:, 2:3]
         return t
 
     def _mask_tensor(self, mask: np.ndarray | None):
@@ -278,9 +282,14 @@ class BaseMatcher:
         return torch.from_numpy(np.ascontiguousarray(mask)).to(self.device)
 
     # -- the public call ------------------------------------------------------------------------------
-    def match(self, image0: np.ndarray, image1: np.ndarray,
-              mask0: np.ndarray | None = None, mask1: np.ndarray | None = None,
-              rotation: float = 0.0) -> Matches:
+    def match(
+        self,
+        image0: np.ndarray,
+        image1: np.ndarray,
+        mask0: np.ndarray | None = None,
+        mask1: np.ndarray | None = None,
+        rotation: float = 0.0,
+    ) -> Matches:
         import torch
 
         rotation = float(rotation) % 360.0
@@ -329,8 +338,11 @@ class BaseMatcher:
         k1 = np.asarray(k1, dtype=np.float64).reshape(-1, 2) / s1
         conf = np.clip(np.nan_to_num(np.asarray(conf, dtype=np.float64).reshape(-1)), 0.0, 1.0)
         # Final check in each image's own pixels: inside the image, inside the caller's mask, confident enough.
-        keep = (inside_mask(mask0, k0, image0.shape[:2]) & inside_mask(mask1, k1, image1.shape[:2])
-                & (conf > self.filter_threshold))
+        keep = (
+            inside_mask(mask0, k0, image0.shape[:2])
+            & inside_mask(mask1, k1, image1.shape[:2])
+            & (conf > self.filter_threshold)
+        )
         return Matches(k0[keep], k1[keep], conf[keep])
 
     def _match_resized(self, image0, image1, mask0, mask1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -347,4 +359,3 @@ class BaseMatcher:
         img, m, A, _ = rotate_image(image1, mask1, rotation, self.info.divisor)
         k0, k1, conf = self._match_resized(image0, img, mask0, m)
         return k0, affine_points(A, k1, inverse=True), conf
-

@@ -4,6 +4,7 @@ Confidence: LoFTR's coarse dual-softmax score, returned if > ``filter_threshold`
 keypoints already have pixel centres at +0.5 (COLMAP's convention).  Matches with an endpoint outside a
 mask are dropped after matching (LoFTR has no keypoints to restrict beforehand).
 """
+
 from __future__ import annotations
 
 import copy
@@ -32,9 +33,13 @@ def _load_loftr(variant: str, path, device: str):
 
 
 class LoFTR(BaseMatcher):
-    info = BackendInfo("loftr", ("loftr-outdoor",),
-                       "LoFTR outdoor (kornia), the POPE paper's matcher; weights from a path/cache/download",
-                       divisor=8, filter_threshold=0.2)
+    info = BackendInfo(
+        "loftr",
+        ("loftr-outdoor",),
+        "LoFTR outdoor (kornia), the POPE paper's matcher; weights from a path/cache/download",
+        divisor=8,
+        filter_threshold=0.2,
+    )
     variant = "outdoor"
 
     def _match_resized(self, image0, image1, mask0, mask1):
@@ -45,12 +50,19 @@ class LoFTR(BaseMatcher):
         with self._autocast():
             out = loftr({"image0": self._to_tensor(image0, gray=True), "image1": self._to_tensor(image1, gray=True)})
         # kornia LoFTR keypoints are in the reference frame: pixel centres at +0.5 already (COLMAP).
-        return (out["keypoints0"].float().cpu().numpy(), out["keypoints1"].float().cpu().numpy(),
-                out["confidence"].float().cpu().numpy())
+        return (
+            out["keypoints0"].float().cpu().numpy(),
+            out["keypoints1"].float().cpu().numpy(),
+            out["confidence"].float().cpu().numpy(),
+        )
 
 
 class LoFTRIndoor(LoFTR):
-    info = BackendInfo("loftr-indoor", ("loftr-indoor",),
-                       "LoFTR indoor_new (kornia); weights from a path/cache/download",
-                       divisor=8, filter_threshold=0.2)
+    info = BackendInfo(
+        "loftr-indoor",
+        ("loftr-indoor",),
+        "LoFTR indoor_new (kornia); weights from a path/cache/download",
+        divisor=8,
+        filter_threshold=0.2,
+    )
     variant = "indoor"

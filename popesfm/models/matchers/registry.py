@@ -1,4 +1,5 @@
 """The matcher backends by name: :func:`build_matcher`, :func:`available_backends` and ``BACKENDS``."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -14,8 +15,7 @@ from .sift import SIFT
 from .xfeat import XFeatLighterGlue, XFeatStar
 
 _CLASSES: dict[str, type[BaseMatcher]] = {
-    c.info.name: c
-    for c in (DiskLightGlue, AlikedLightGlue, XFeatLighterGlue, XFeatStar, LoFTR, LoFTRIndoor, SIFT)
+    c.info.name: c for c in (DiskLightGlue, AlikedLightGlue, XFeatLighterGlue, XFeatStar, LoFTR, LoFTRIndoor, SIFT)
 }
 # Static description of each backend (its defaults), by name
 BACKENDS: dict[str, BackendInfo] = {name: c.info for name, c in _CLASSES.items()}
@@ -69,8 +69,17 @@ def available_backends() -> list[dict[str, Any]]:
             source = ", ".join(dict.fromkeys(sources))
         else:
             source = "weights missing: " + "; ".join(
-                _weights.how_to_provide(k) for k in info.weights if _weights.locate_quiet(k) is None)
-        rows.append({"kind": "matcher", "name": info.name, "default": info.name == default,
-                     "weights": list(info.weights), "available": ok, "source": source,
-                     "description": info.description})
+                _weights.how_to_provide(k) for k in info.weights if _weights.locate_quiet(k) is None
+            )
+        rows.append(
+            {
+                "kind": "matcher",
+                "name": info.name,
+                "default": info.name == default,
+                "weights": list(info.weights),
+                "available": ok,
+                "source": source,
+                "description": info.description,
+            }
+        )
     return rows

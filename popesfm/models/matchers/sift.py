@@ -5,6 +5,7 @@ is below ``MatcherConfig.ratio`` (0.8).  The keypoint budget is spent inside the
 have pixel centres at integers (+0.5; with ``enable_precise_upscale``, as OpenCV's default first octave
 shifts them by 0.25 px).
 """
+
 from __future__ import annotations
 
 import cv2
@@ -14,14 +15,26 @@ from .base import BackendInfo, BaseMatcher
 
 
 class SIFT(BaseMatcher):
-    info = BackendInfo("sift", (),
-                       "OpenCV SIFT + mutual nearest neighbour + Lowe ratio test (no weights)",
-                       divisor=1, max_keypoints=4096, filter_threshold=0.0, half=False)
+    info = BackendInfo(
+        "sift",
+        (),
+        "OpenCV SIFT + mutual nearest neighbour + Lowe ratio test (no weights)",
+        divisor=1,
+        max_keypoints=4096,
+        filter_threshold=0.0,
+        half=False,
+    )
 
     def _match_resized(self, image0, image1, mask0, mask1):
         # enable_precise_upscale: without it OpenCV's doubled first octave shifts keypoints by +0.25 px
-        sift = cv2.SIFT_create(nfeatures=int(self.max_keypoints), nOctaveLayers=3, contrastThreshold=0.04,
-                               edgeThreshold=10, sigma=1.6, enable_precise_upscale=True)
+        sift = cv2.SIFT_create(
+            nfeatures=int(self.max_keypoints),
+            nOctaveLayers=3,
+            contrastThreshold=0.04,
+            edgeThreshold=10,
+            sigma=1.6,
+            enable_precise_upscale=True,
+        )
 
         def detect(img, mask):
             gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
