@@ -84,7 +84,8 @@ def main(argv=None) -> int:
 
     import torch
 
-    from popesfm.models.segment import SegmenterParams, build_segmenter
+    from popesfm.models.segment import SegmenterParams
+    from popesfm.models.segmenters import build_segmenter
 
     data = load_lmo(args.data)
     rng = np.random.default_rng(args.seed)

@@ -55,8 +55,8 @@ def evaluate_set(
 ) -> dict:
     """Per view: the GT-mask IoU of each rule's choice (see the module docstring)."""
     from popesfm.detect import DetectConfig, Detector
+    from popesfm.detect.subject import centre_distance, choose_subject
     from popesfm.io import load_image, load_mask
-    from popesfm.subject import centre_distance, choose_subject
 
     class _Keeping(Detector):  # keeps the proposals of the last call for the other rules
         def _proposals(self, pc, target, seconds):

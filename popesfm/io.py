@@ -45,9 +45,8 @@ def list_image_entries(folder: Path | str) -> tuple[list[Path], list[tuple[str, 
         try:
             st = os.stat(p)
         except OSError as exc:
-            why = {errno.ELOOP: "a symbolic-link loop", errno.ENOENT: "a broken symbolic link"}.get(
-                exc.errno, exc.strerror or str(exc)
-            )
+            known = {errno.ELOOP: "a symbolic-link loop", errno.ENOENT: "a broken symbolic link"}
+            why = known.get(exc.errno or 0, exc.strerror or str(exc))
             skipped.append((p.name, f"skipped: {why}"))
             continue
         if stat.S_ISREG(st.st_mode):
@@ -106,7 +105,7 @@ def load_image(path: Path | str, with_alpha: bool = False):
         raise ImageError(f"not a file: {path}")
     try:
         with _quiet_open(path) as im:
-            _check_pixels(*im.size, path)
+            _check_pixels(im.size[0], im.size[1], path)
             im = ImageOps.exif_transpose(im)
             im.load()
             alpha = None
@@ -256,7 +255,8 @@ def parse_intrinsics(text: str) -> Intrinsics:
         raise ValueError(f"invalid intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy")
     if not all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0 or vals[2] < 0 or vals[3] < 0:
         raise ValueError(f"invalid intrinsics {text!r}: focal lengths must be > 0 and the principal point >= 0")
-    return Intrinsics(*vals, source="given")
+    fx, fy, cx, cy = vals
+    return Intrinsics(fx, fy, cx, cy, source="given")
 
 
 # Plausible intrinsics relative to the image's longer side L: a focal length from 0.05 L (a field of view of

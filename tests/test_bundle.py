@@ -120,7 +120,7 @@ def test_local_ba_touches_only_the_given_images_and_their_points():
             d * pose.rotation, pose.translation + 0.1 * rng.normal(size=3)
         )
     before = _poses(rec)
-    pts_before = {p: rec.points3D[p].xyz.copy() for p in rec.points3D.keys()}
+    pts_before = {p: rec.points3D[p].xyz.copy() for p in rec.points3D}
     seen = {p.point3D_id for i in (5, 6) for p in rec.image(i).get_observation_points2D()}
     nb = covisible_images(rec, 5)
     assert 6 in nb and 5 not in nb

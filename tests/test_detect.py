@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from popesfm.detect import DetectConfig, Detector
-from popesfm.guides import clusters, colour_peaks, peaks
+from popesfm.detect.guides import clusters, colour_peaks, peaks
 
 SCENE_VIEWS, SCENE_SEED = 12, 5  # views 30 deg apart; the prompt half-way between views 0 and 1
 
@@ -146,7 +146,7 @@ def _disc(shape, centre, radius):
 
 
 def test_subject_score_prefers_the_whole_central_object():
-    from popesfm.subject import subject_score
+    from popesfm.detect.subject import subject_score
 
     shape = (240, 320)
     whole = _disc(shape, (160, 120), 60)  # the object, in the middle of the photo
@@ -269,7 +269,7 @@ def test_bad_select_is_a_one_line_error():
 
 
 def test_the_ground_around_the_object_is_not_the_subject():
-    from popesfm.subject import choose_subject
+    from popesfm.detect.subject import choose_subject
 
     shape = (240, 320)
     obj = _disc(shape, (170, 130), 40)

@@ -96,10 +96,13 @@ def test_other_errors_are_not_taken_for_out_of_memory(monkeypatch):
 def test_segmenter_out_of_memory_half_precision_then_cpu(monkeypatch, caplog):
     from popesfm.models import segment as S
 
-    seg = S.SamSegmenter(model="gpu-model", name="mobilesam", device="cuda", half=False)
     loaded = []
-    monkeypatch.setattr(
-        S, "_load_model", lambda name, device, allow: (loaded.append((name, device)) or "cpu-model", None)
+    seg = S.SamSegmenter(
+        model="gpu-model",
+        name="mobilesam",
+        device="cuda",
+        half=False,
+        cpu_model=lambda: loaded.append(("mobilesam", "cpu")) or "cpu-model",
     )
     seen = []
 

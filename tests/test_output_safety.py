@@ -38,7 +38,7 @@ def test_a_new_folder_is_marked_first_and_locked(tmp_path):
     with claim_output(tmp_path / "out") as claim:
         assert read_marker(claim.layout.root)["format"] == "popesfm-output"
         assert (claim.layout.root / LOCK).is_file()
-        with pytest.raises(OutputFolderError, match=r"in use by another popesfm run \(pid %d" % os.getpid()):
+        with pytest.raises(OutputFolderError, match=rf"in use by another popesfm run \(pid {os.getpid()}"):
             claim_output(tmp_path / "out", resume=True)
     claim_output(tmp_path / "out", resume=True).release()  # released: usable again
 

@@ -338,7 +338,7 @@ def test_live_viewer_shows_growth_and_flies_to_a_view(browser):
             v.on_update(rec, report)
             # the mapper goes on with the next view; a throttled model copy is taken at one of its next calls
             _wait(
-                lambda: v.on_stage(f"{registered % n_views:03d}.png", "detect") or v.version > drawn,
+                lambda r=registered, d=drawn: v.on_stage(f"{r % n_views:03d}.png", "detect") or v.version > d,
                 timeout=20,
                 interval=0.2,
             )
@@ -348,7 +348,7 @@ def test_live_viewer_shows_growth_and_flies_to_a_view(browser):
             need = 150 if not counts else 2 * counts[0]
             shots = []
             try:
-                _wait(lambda: shots.append(_red(b.screenshot())) or shots[-1] > need, timeout=20, interval=0.3)
+                _wait(lambda s=shots, n=need: s.append(_red(b.screenshot())) or s[-1] > n, timeout=20, interval=0.3)
             except TimeoutError:
                 pytest.fail(f"red pixels {shots[-3:]} never exceeded {need} (earlier screenshots: {counts})")
             counts.append(shots[-1])

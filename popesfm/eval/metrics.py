@@ -359,9 +359,9 @@ def symmetries_from_models_info(info: Mapping[str, Any], continuous_steps: int =
     """The symmetry transforms of one BOP ``models_info.json`` entry, identity first.
 
     ``symmetries_discrete`` are flat row-major 4x4 matrices (translation in the model's units, mm for
-    BOP; the rotation part is replaced by the nearest rotation); each ``symmetries_continuous`` entry ``{"axis", "offset"}`` is sampled at ``continuous_steps``
-    angles and combined with every discrete one, as the BOP toolkit does.  A symmetry ``S`` means that
-    the pose ``T_m2c`` and ``T_m2c @ S`` look the same.
+    BOP; the rotation part is replaced by the nearest rotation); each ``symmetries_continuous`` entry
+    ``{"axis", "offset"}`` is sampled at ``continuous_steps`` angles and combined with every discrete one,
+    as the BOP toolkit does.  A symmetry ``S`` means that the pose ``T_m2c`` and ``T_m2c @ S`` look the same.
     """
     disc = [np.eye(4)]
     for s in info.get("symmetries_discrete", []):

@@ -280,6 +280,7 @@ def _write_masks(views: list[RegisteredView], to: Path, required: bool) -> bool:
             )
         return False
     for v in views:
+        assert v.mask_path is not None  # every view has one (checked above)
         m = read_mask(v.mask_path)
         if m.shape != (int(v.camera.height), int(v.camera.width)):
             raise ExportError(
@@ -404,6 +405,7 @@ def export_instant_ngp(
         if alpha_masks:
             rel = f"images/{_mask_name(v.name)}"
             rgb = read_rgb(v.image_path)
+            assert v.mask_path is not None  # alpha masks need every view's mask (checked first)
             m = read_mask(v.mask_path)
             if m.shape != rgb.shape[:2]:
                 raise ExportError(f"mask {v.mask_path} does not have the size of {v.image_path}")

@@ -432,9 +432,12 @@ def relative_pose(
             hom = _guard(lambda: _homography_pose(kpts0, kpts1, K0, K1, cfg))
             if hom is not None:
                 support["homography"] = hom[3]
-                if hom[3] > cfg.max_h_inlier_ratio * support["essential"] and np.linalg.norm(hom[1]) > 0:
-                    if hom[2].sum() > m_e.sum():
-                        model, R, t, mask = "homography", hom[0], hom[1], hom[2]
+                if (
+                    hom[3] > cfg.max_h_inlier_ratio * support["essential"]
+                    and np.linalg.norm(hom[1]) > 0
+                    and hom[2].sum() > m_e.sum()
+                ):
+                    model, R, t, mask = "homography", hom[0], hom[1], hom[2]
 
     if R is None:
         return done(TwoViewResult("failed", "no geometric model could be fitted to the matches", support=support))

@@ -1,6 +1,6 @@
 """The catalogue of model backends: what exists, whether its weights are here, and checking a choice.
 
-Each backend module (``segment``, ``matchers``, ``describe``) lists its backends with ``available_backends()``;
+Each backend module (``segmenters``, ``matchers``, ``describe``) lists its backends with ``available_backends()``;
 this module gathers them (for ``popesfm models``) and checks a :class:`popesfm.config.ModelConfig` before
 any work, so that a misspelt backend, a device this machine lacks or missing weights are one line before a
 run writes anything.
@@ -14,7 +14,7 @@ import re
 from ..config import ModelConfig
 from .weights import MissingWeightsError, update_explicit
 
-KINDS = (("segmenter", "segment"), ("matcher", "matchers"), ("descriptor", "describe"))
+KINDS = (("segmenter", "segmenters"), ("matcher", "matchers"), ("descriptor", "describe"))
 
 
 def backend_rows() -> tuple[list[dict], list[str]]:

@@ -512,7 +512,7 @@ def build_descriptor(
             built.append(ColorTextureDescriptor(params))
         elif p == "sam-pool":
             if segmenter is None:
-                from .segment import build_segmenter
+                from .segmenters import build_segmenter
 
                 segmenter = build_segmenter(config.segmenter, config)
             built.append(SamPoolDescriptor(segmenter, params))

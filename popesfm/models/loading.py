@@ -32,7 +32,7 @@ class Models:
     @property
     def segmenter(self) -> Any:
         if self._segmenter is None:
-            from .segment import build_segmenter
+            from .segmenters import build_segmenter
 
             self._segmenter = build_segmenter(self.config.segmenter, self.config)
         return self._segmenter

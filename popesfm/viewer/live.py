@@ -34,6 +34,7 @@ import numpy as np
 
 from ..sfm.observer import ReconstructionObserver
 from .access import guarded_serve, is_loopback, network_addresses, view_image_path
+from .panel import ViewerPanel
 from .scene import (
     CAMERA_COLOR,
     CURRENT_COLOR,
@@ -46,13 +47,11 @@ from .scene import (
     downscale,
     filter_points,
     initial_camera,
-    load_mask,
     load_rgb,
     overlay_mask,
     safe_name,
     scene_scale,
     subsample_view,
-    view_label,
 )
 
 __all__ = ["LiveViewer"]
@@ -77,7 +76,7 @@ class _Stats:
     capture_s: list[float] = field(default_factory=list)
 
 
-class LiveViewer(ReconstructionObserver):
+class LiveViewer(ViewerPanel, ReconstructionObserver):
     """viser viewer of a reconstruction; also the mapper's observer for ``reconstruct --viewer``.
 
     Starts a viser server on ``host:port`` (localhost by default; the next free port when ``port`` is taken,
@@ -358,50 +357,6 @@ class LiveViewer(ReconstructionObserver):
         return True
 
     # ------------------------------------------------------------------------------------------------- GUI --
-    def _build_gui(self) -> None:
-        gui = self.server.gui
-        gui.configure_theme(control_width="medium", dark_mode=False, show_logo=False, show_share_button=False)
-        with gui.add_folder("Progress"):
-            self._progress_md = gui.add_markdown("Waiting for the reconstruction ...")
-            self._progress_bar = gui.add_progress_bar(0.0)
-        with gui.add_folder("Current view"):
-            self._stage_md = gui.add_markdown("_no view yet_")
-            self._view_image = gui.add_image(np.full((3, 4, 3), 230, np.uint8), visible=False)
-        with gui.add_folder("Display"):
-            self._point_size = gui.add_slider("Point size (x auto)", min=0.1, max=5.0, step=0.1, initial_value=1.0)
-            self._min_track = gui.add_slider("Min track length", min=0, max=20, step=1, initial_value=0)
-            self._max_err = gui.add_number("Max reproj. error (px, 0 = off)", 0.0, min=0.0, step=0.1)
-            self._show_frustums = gui.add_checkbox("Show cameras", True)
-            self._show_thumbs = gui.add_checkbox("Show thumbnails", True)
-            self._points_md = gui.add_markdown("0 points")
-        self._views_folder = gui.add_folder("Views (click to fly there)")
-
-        @self._point_size.on_update
-        def _(_event) -> None:
-            with self._lock:
-                self._gui_dirty["points"] = True
-            self._wake.set()
-
-        def _filters_changed(_event) -> None:
-            need = int(self._min_track.value) > 2 or float(self._max_err.value) > 0
-            with self._lock:
-                self._need_attributes = need
-                self._gui_dirty["points"] = True
-                if need and self._rec_ref is not None:
-                    self._rec_dirty = True  # the next observer call copies the model with attributes
-            self._wake.set()
-
-        self._min_track.on_update(_filters_changed)
-        self._max_err.on_update(_filters_changed)
-
-        def _cams_changed(_event) -> None:
-            with self._lock:
-                self._gui_dirty["cameras"] = True
-            self._wake.set()
-
-        self._show_frustums.on_update(_cams_changed)
-        self._show_thumbs.on_update(_cams_changed)
-
     # --------------------------------------------------------------------------------------- viewer thread --
     def _run(self) -> None:
         while not self._stop.is_set():
@@ -587,73 +542,3 @@ class LiveViewer(ReconstructionObserver):
             img = downscale(overlay_mask(stage.image, stage.mask), self.config.panel_px)
             self._view_image.image = img
             self._view_image.visible = True
-
-    def _update_progress(self) -> None:
-        rep = self._report
-        names = self._all_view_names()
-        total = len(names)
-        status = {v["name"]: v["status"] for v in rep["views"]}
-        registered = sum(1 for n in names if status.get(n) == "registered")
-        failed = sum(1 for n in names if status.get(n) == "failed")
-        if self._snapshot is not None and not rep["views"]:
-            registered = sum(1 for c in self._snapshot.cameras if c.name != self._prompt_name)
-        npts = self._snapshot.num_points if self._snapshot is not None else 0
-        stage = ""
-        if self._current is not None and not rep.get("finished") and not self._finished:
-            stage = f" · {self._current.stage}" + (f" `{self._current.view_name}`" if self._current.view_name else "")
-        state = "finished" if (rep.get("finished") or self._finished) else "running"
-        self._progress_md.content = (
-            f"**{registered} / {total} views registered**, {failed} failed · {npts:,} points · {state}{stage}"
-        )
-        self._progress_bar.value = 100.0 * registered / total if total else 0.0
-
-    def _all_view_names(self) -> list[str]:
-        names = list(self._view_names)
-        for v in self._report["views"]:
-            if v["name"] not in names:
-                names.append(v["name"])
-        return [n for n in names if n != self._prompt_name]
-
-    def _update_views_list(self) -> None:
-        by_name = {v["name"]: v for v in self._report["views"]}
-        registered_now = {c.name for c in self._snapshot.cameras} if self._snapshot is not None else set()
-        rows = ([self._prompt_name] if self._prompt_name else []) + self._all_view_names()
-        for name in rows:
-            v = by_name.get(name, {})
-            status = v.get("status") or ("registered" if name in registered_now else "pending")
-            if name == self._prompt_name:
-                status = "prompt"
-            label, color = view_label(name, status, v.get("reason", ""), v.get("num_inliers"))
-            b = self._view_buttons.get(name)
-            if b is None:
-                with self._views_folder:
-                    b = self.server.gui.add_button(label, color=color, hint=v.get("reason") or None)
-                b.on_click(lambda event, n=name: self._on_view_clicked(n, event.client))
-                self._view_buttons[name] = b
-            else:
-                if b.label != label:
-                    b.label = label
-                if b.color != color:
-                    b.color = color
-                hint = v.get("reason") or None
-                if b.hint != hint:
-                    b.hint = hint
-
-    def _on_view_clicked(self, name: str, client=None) -> None:
-        moved = self.move_camera_to(name, client)
-        v = next((v for v in self._report["views"] if v["name"] == name), None)
-        if not moved and client is not None:
-            reason = (v or {}).get("reason") or (v or {}).get("status") or "not registered yet"
-            client.add_notification(f"{name} is not registered", reason, auto_close_seconds=5.0)
-        # show the view with its stored mask, when the files are known
-        img_path = self._image_path(name)
-        if img_path is not None:
-            from ..sfm.state import OutputLayout
-
-            image = load_rgb(img_path, 2 * self.config.panel_px)
-            mask = None
-            if self.out_dir is not None:
-                mp = OutputLayout(self.out_dir).mask_path(name)
-                mask = load_mask(mp) if mp.is_file() else None
-            status = (v or {}).get("status", "prompt" if name == self._prompt_name else "")
-            self.show_view(name, image, mask, stage=status)

@@ -27,7 +27,7 @@ class SIFT(BaseMatcher):
 
     def _match_resized(self, image0, image1, mask0, mask1):
         # enable_precise_upscale: without it OpenCV's doubled first octave shifts keypoints by +0.25 px
-        sift = cv2.SIFT_create(
+        sift = cv2.SIFT_create(  # type: ignore[attr-defined]
             nfeatures=int(self.max_keypoints),
             nOctaveLayers=3,
             contrastThreshold=0.04,
@@ -63,5 +63,4 @@ class SIFT(BaseMatcher):
                 i0.append(a.queryIdx)
                 i1.append(a.trainIdx)
                 conf.append(1.0 - ratio)
-        i0, i1 = np.asarray(i0, dtype=np.int64), np.asarray(i1, dtype=np.int64)
-        return p0[i0], p1[i1], np.asarray(conf, dtype=np.float64)
+        return p0[np.asarray(i0, np.int64)], p1[np.asarray(i1, np.int64)], np.asarray(conf, dtype=np.float64)
