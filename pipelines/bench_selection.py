@@ -10,7 +10,7 @@ the same proposals are scored by the other rules, so every rule sees identical p
   proposals are recomputed, the table says in how many views they differ): among the top 3 of the
   retrieval plus SAM's mask for their union box (when it resembles the prompt at least as much), the
   largest area per distance of the centroid from the image centre, a mask that surrounds another
-  candidate excluded (``popesfm.subject.choose_subject``); ``subject without union``: the same on the
+  candidate excluded (``popesfm.detect.subject.choose_subject``); ``subject without union``: the same on the
   top 3 alone;
 * ``largest`` / ``central``: the largest / the most central of the top 3 (the two halves of ``subject``);
 * ``best proposal``: the proposal closest to the GT mask (the best any rule could do among the proposals;

@@ -12,7 +12,7 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    frame (with the prompt shrunk to ``guide_prompt_size`` so that its scale is near the object's in a
    full frame), optionally peaks of the similarity between the prompt's SAM features and the target's,
    plus an optional coarse grid (``grid_points``).  ``proposals="grid"`` is the automatic grid.  Recall of
-   each guide against the grid on LM-O: docs/benchmarks.md.  The guides are in :mod:`popesfm.guides`.
+   each guide against the grid on LM-O: docs/benchmarks.md.  The guides are in :mod:`popesfm.detect.guides`.
 3. **Crops**: each proposal box enlarged by ``crop_enlarge`` (30 %), made square, resized to ``crop_size``
    (512) with the crop's intrinsics (:func:`popesfm.crop.make_crop`).
 4. **Global retrieval**: cosine similarity of the prompt's global descriptor with each proposal's; the
@@ -22,7 +22,7 @@ Steps of :meth:`Detector.detect` (every constant is in :class:`DetectConfig`):
    ``criterion_min_matches``, so two lucky matches do not score 1.0); the best criterion wins.  The
    criterion is chosen per matcher (see below).  ``mode="global-only"`` skips this step (top-1 of the
    retrieval, the paper's ablation row).  ``select="subject"`` (the reconstruction's default) replaces
-   the re-rank by a prior of photos taken of one object (:mod:`popesfm.subject`): among the top-K, the
+   the re-rank by a prior of photos taken of one object (:mod:`popesfm.detect.subject`): among the top-K, the
    proposal with the largest area per distance of its centroid from the image centre (``subject_score``),
    unless it surrounds another candidate (the ground around the object; ``choose_subject``); SAM's mask for
    the box around the top-K joins the candidates when it resembles the prompt at least as much as that pick

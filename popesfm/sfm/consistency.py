@@ -105,19 +105,17 @@ def pair_support(
     images are registered and not in ``exclude``: a match agrees when it lies within ``max_error`` pixels
     (COLMAP's verification measure, :func:`_agreeing`) of the epipolar geometry of the model's relative pose
     ``X_b = R_ab X_a + t_ab`` (from the two ``cam_from_world`` poses)."""
-    from ..eval.metrics import relative_pose
-
     poses, cams = {}, {}
     for iid, img in rec.images.items():
         if img.has_pose:
-            T = img.cam_from_world().matrix()
-            poses[iid] = (T[:, :3], T[:, 3])
+            poses[iid] = img.cam_from_world()
             cams[iid] = rec.camera(img.camera_id)
     out = {iid: Support() for iid in poses}
     for p in pairs:
         if p.a not in poses or p.b not in poses or p.a in exclude or p.b in exclude:
             continue
-        R, t = relative_pose(poses[p.a], poses[p.b])
+        b_from_a = (poses[p.b] * poses[p.a].inverse()).matrix()
+        R, t = b_from_a[:, :3], b_from_a[:, 3]
         good = int(_agreeing(cams[p.a], cams[p.b], p.kpts_a, p.kpts_b, R, t, max_error).sum())
         n = len(p.kpts_a)
         for x, y in ((p.a, p.b), (p.b, p.a)):
