@@ -350,13 +350,15 @@ def _T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def relative_gt(a: LmoInstance, b: LmoInstance, symmetries: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, float]:
     """GT ``T_b @ inv(T_a)`` (R, t) and the smallest rotation angle over ``T_b S inv(T_a)``."""
+    from popesfm.geometry.rotations import rotation_angle_deg
+
     Ta_inv = np.linalg.inv(_T(a.R, a.t))
     Tb = _T(b.R, b.t)
     T = Tb @ Ta_inv
     best = 180.0
     for S in [np.eye(4)] + list(symmetries):
         Rs = (Tb @ S @ Ta_inv)[:3, :3]
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(Rs) - 1) / 2, -1, 1))))
+        ang = rotation_angle_deg(Rs)
         best = min(best, ang)
     return T[:3, :3], T[:3, 3], best
 

@@ -342,8 +342,10 @@ def run_demo(root: Path, cfg, methods: list[str]) -> list[dict]:
     models = load_models(cfg)
     out = []
 
+    from popesfm.geometry.rotations import rotation_difference_deg
+
     def err(R):
-        return float(np.degrees(np.arccos(np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1))))
+        return rotation_difference_deg(R, R_gt)
 
     for m in methods:
         if m == "identity":

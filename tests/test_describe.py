@@ -13,6 +13,7 @@ from popesfm.crop import mask_box
 from popesfm.models import describe as D
 from popesfm.models import segment as S
 from popesfm.models import weights as W
+from popesfm.models.segmenters import build_segmenter
 from popesfm.models.weights import MissingWeightsError
 
 
@@ -77,7 +78,7 @@ def prompt_crop(seed=1):
 @pytest.fixture(scope="module")
 def seg():
     W.set_explicit(None)
-    return S.build_segmenter(
+    return build_segmenter(
         "mobilesam", ModelConfig(device="cpu"), params=S.SegmenterParams(points_per_side=6, input_long_side=512)
     )
 

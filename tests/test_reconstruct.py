@@ -331,8 +331,7 @@ def test_live_viewer_during_a_real_reconstruct(scene, full_run, tmp_path, browse
 
     b = browser
     out = tmp_path / "run"
-    (out / "cache").mkdir(parents=True)  # the full run's matches: this test is about the viewer
-    shutil.copytree(full_run.out_dir / "cache" / "matches", out / "cache" / "matches")
+    _seed_cache(out, full_run.out_dir)  # the full run's matches: this test is about the viewer
     shots: list[tuple[int, int]] = []
 
     class Shooter:

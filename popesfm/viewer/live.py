@@ -190,7 +190,9 @@ class LiveViewer(ViewerPanel, ReconstructionObserver):
             subsample_view(mask, self.config.panel_px),
         )
         with self._lock:
-            if st.image is None and self._pending_stage is not None and self._pending_stage.view_name == st.view_name:
+            # a stage without an image keeps the newest image not drawn yet (of this view or the one before),
+            # so a view's mask is shown even when the mapper moves on before the viewer's thread draws it
+            if st.image is None and self._pending_stage is not None:
                 st.image, st.mask = self._pending_stage.image, self._pending_stage.mask
             self._pending_stage = st
         captured = self._maybe_capture(force=False)
