@@ -1,4 +1,4 @@
-"""``popesfm demo`` and ``popesfm synth``: the synthetic scene with exact ground truth (popesfm/synthetic.py)."""
+"""``popesfm demo`` and ``popesfm synth``: the synthetic scene with exact ground truth (popesfm/synthetic/)."""
 
 from __future__ import annotations
 
@@ -125,7 +125,7 @@ def demo_cmd(out, views, seed, viewer, port, overrides, **model_kw):
         live.wait_forever()
 
 
-# --- synth (popesfm/synthetic.py) -------------------------------------------------------------------
+# --- synth (popesfm/synthetic/) -------------------------------------------------------------------
 @click.command("synth")
 @click.argument("out", type=click.Path(path_type=str))
 @click.option("--views", default=12, show_default=True, type=click.IntRange(1, 999), help="number of image views")
@@ -156,7 +156,7 @@ def synth_cmd(out, views, seed, width, height, distractors, elevation, radius, o
     One textured target box on a textured ground plane with distractor objects (partial occlusions),
     seen by --views cameras on a hemisphere around it. Writes OUT/images/000.png..., OUT/prompt.png (a tight
     crop of the target from an extra view), OUT/gt_masks/ (visible target masks) and OUT/gt.json (per view
-    K and cam_from_object pose in the target's frame, boxes, the target's 3-D box). See popesfm/synthetic.py.
+    K and cam_from_object pose in the target's frame, boxes, the target's 3-D box). See popesfm/synthetic/files.py.
     """
     import time
 
