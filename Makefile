@@ -32,7 +32,7 @@ $(STAMP): pyproject.toml constraints.txt requirements-weights.txt
 install: $(STAMP)
 
 $(TEST_STAMP): $(STAMP)
-	$(PIP) install -q -c constraints.txt -e '.[test]'
+	$(PIP) install -q -c constraints.txt -e '.[test,ray]'
 	@touch $(TEST_STAMP)
 
 # Browser for the viewer tests (tests/test_viewer.py): Debian's chromium, installed when missing and we are root.

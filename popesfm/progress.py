@@ -91,3 +91,60 @@ class CountBar:
 
     def close(self) -> None:
         self._progress.stop()
+
+
+class BatchBar:
+    """The overall bar of ``popesfm batch`` on stderr (jobs done / failed / running) with one line per
+    finished job above it; plain lines only when stderr is not a TTY."""
+
+    def __init__(self, total: int, enabled: bool = True):
+        self.total, self.enabled = total, enabled
+        self.done = self.failed = self.in_flight = 0
+        self._progress: Any = None
+        self._task: Any = None
+        if enabled and sys.stderr.isatty():
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._progress = Progress(
+                TextColumn("jobs"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TextColumn("{task.description}"),
+                console=Console(stderr=True),
+            )
+            self._progress.start()
+            self._task = self._progress.add_task(self._text(), total=total)
+
+    def _text(self) -> str:
+        return f"done {self.done}, failed {self.failed}, running {self.in_flight}"
+
+    def _refresh(self) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, completed=self.done + self.failed, description=self._text())
+
+    def job_done(self, line: str, failed: bool = False) -> None:
+        """A job ended: its line, and the bar counts it."""
+        if failed:
+            self.failed += 1
+        else:
+            self.done += 1
+        if not self.enabled:
+            return
+        if self._progress is not None:
+            self._progress.console.print(line, markup=False, highlight=False)
+            self._refresh()
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def running(self, n: int) -> None:
+        """``n`` jobs are in flight."""
+        if n != self.in_flight:
+            self.in_flight = n
+            self._refresh()
+
+    def close(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None

@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1] / "popesfm"
 # the stack (they may use it; nothing in it uses them).
 LAYERS = [
     ["__main__", "cli"],
-    ["viewer", "export"],
+    ["viewer", "export", "batch"],
     ["sfm"],
     ["detect", "pose"],
     ["geometry"],

@@ -14,6 +14,7 @@ from pathlib import Path
 import click
 
 from .. import __version__
+from .batch import batch_cmd
 from .common import (
     EXIT_FAILURE,
     EXIT_INTERRUPTED,
@@ -39,6 +40,7 @@ def main() -> None:
     Typical use:
       popesfm reconstruct images/ --prompt obj.png --out OUT
       popesfm pose --prompt obj.png --target view.jpg
+      popesfm batch jobs.csv --out DIR
       popesfm synth /tmp/scene --views 12 --seed 3
     """
 
@@ -118,6 +120,7 @@ main.add_command(demo_cmd)
 main.add_command(synth_cmd)
 main.add_command(pose_cmd)
 main.add_command(pose_batch_cmd)
+main.add_command(batch_cmd)
 
 
 # --- reconstruct ------------------------------------------------------------------------------------
