@@ -451,8 +451,8 @@ def run_batch(
             done[job.name] = result_from_report(job.name, report, skipped=True)
         else:
             todo.append(job)
-    ray = import_ray()
-    out.mkdir(parents=True, exist_ok=True)
+    started = start_ray(address, num_cpus) if todo else False  # first: it sets Ray's environment up
+    ray = import_ray() if todo else None
     bar = BatchBar(len(jobs), enabled=progress)
 
     def record(r: JobResult) -> None:
@@ -462,11 +462,11 @@ def run_batch(
         if on_result is not None:
             on_result(r)
 
-    for r in list(done.values()):
-        record(r)
-    started = start_ray(address, num_cpus) if todo else False
     try:
-        if todo:
+        out.mkdir(parents=True, exist_ok=True)
+        for r in list(done.values()):
+            record(r)
+        if ray is not None:
             # max_calls=0: keep the worker (and its loaded models) for the next job, GPU tasks too
             task = ray.remote(max_calls=0)(run_job).options(
                 num_cpus=cpus_per_job,
@@ -492,7 +492,7 @@ def run_batch(
                 bar.running(min(len(pending), slots))
     finally:
         bar.close()
-        if started:
+        if started and ray is not None:
             ray.shutdown()
     results = [done[j.name] for j in jobs]
     write_summary(out, results)

@@ -242,7 +242,9 @@ def test_killed_worker_is_retried(batch_run):
     assert batch_run["killed"], "the worker of job a was never seen running"
     starts = [ln for ln in (out / "a" / "log.txt").read_text().splitlines() if "popesfm reconstruct" in ln]
     assert len(starts) == 2 and starts[1].endswith("resumed)"), starts
-    assert int((out / "a" / ".popesfm.lock").read_text().split()[1]) != batch_run["killed"][0]
+    lock = (out / "a" / ".popesfm.lock").read_text()
+    assert int(lock.split()[1]) != batch_run["killed"][0]
+    assert "--node-ip-address=127.0.0.1" in lock  # the local Ray is bound to the loopback address
     b_starts = [ln for ln in (out / "b" / "log.txt").read_text().splitlines() if "popesfm reconstruct" in ln]
     assert len(b_starts) == 1
     assert _rows(out)["a"]["status"] == "finished"
