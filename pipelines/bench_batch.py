@@ -121,7 +121,7 @@ def main(argv=None) -> int:
         f"{args.cpus} CPUs; load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end",
         "",
         "| run | jobs in flight | finished | wall s | jobs / min | per job s (wall / jobs) | job s, first on a worker "
-        "(models load) / later | Ray start s | overhead per job vs plain warm s |",
+        "(models load) / later | Ray start s | per job minus plain warm s |",
         "|---|---|---|---|---|---|---|---|---|",
         f"| plain `reconstruct`, one process | 1 | {len(secs)}/{len(secs)} | {sum(secs):.1f} | "
         f"{60 * len(secs) / sum(secs):.2f} | {statistics.mean(secs):.1f} | {secs[0]:.1f} / "
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         rows.append(
             f"| `run_batch`, --cpus-per-job {r['cpus_per_job']:g} | {r['in_flight']} | {r['finished']}/{r['jobs']} "
             f"| {r['wall']:.1f} | {60 * r['jobs'] / r['wall']:.2f} | {per_job:.1f} | {r['cold']:.1f} ({r['n_cold']}) / "
-            f"{r['warm']:.1f} | {r['ray_start']:.1f} | {per_job * r['in_flight'] - warm_plain:+.1f} |"
+            f"{r['warm']:.1f} | {r['ray_start']:.1f} | {per_job - warm_plain:+.1f} |"
         )
     rows += [
         "",
