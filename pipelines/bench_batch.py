@@ -3,14 +3,16 @@
 ``--objects`` synthetic scenes (seeds 0..N-1, ``--views`` views at ``--width`` x ``--height``, GT masks, so
 the detector is out of the timing) are reconstructed
 
-* plainly, one ``reconstruct`` after another in this process (the first one loads the models: "cold"; the
-  next ones find them loaded: "warm"), for ``--plain`` objects;
+* plainly, one ``reconstruct`` after another in this process, first (the first one imports torch and
+  pycolmap's stages and loads the models, as a fresh process would: "cold"; the next ones find them loaded:
+  "warm"), for ``--plain`` objects;
 * by :func:`popesfm.batch.run_batch` on a local Ray of ``--cpus`` CPUs, once per entry of
   ``--cpus-per-job`` (2 on 2 cores: one job at a time with both cores; 1: two jobs at once, one core each).
 
 Printed (and written to ``--out`` as markdown): wall time, jobs per minute, the jobs' own seconds (from their
-reports; a worker's first job loads the models, its later ones do not), Ray's start-up, the per-job overhead
-of Ray against the plain warm ``reconstruct``, and each job folder's size (what a shared filesystem carries).
+reports; a worker's first job loads the models, its later ones do not), Ray's start-up, the CPU seconds of
+Ray's own service processes during the batch, the per-job difference to the plain warm ``reconstruct``, and
+each job folder's size (what a shared filesystem carries).
 
     python -m pipelines.bench_batch --objects 8 --views 4 --out /tmp/bench_batch.md
 """
@@ -61,6 +63,22 @@ def plain(jobs: list, work: Path) -> list[float]:
     return secs
 
 
+def ray_service_cpu_s() -> float:
+    """CPU seconds so far of this machine's Ray service processes (GCS, raylet, agents, monitors; not the
+    workers that run the jobs)."""
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            cmd = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ")
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        service = b"/ray/" in cmd and b"default_worker.py" not in cmd
+        if service or cmd.startswith((b"ray::DashboardAgent", b"ray::RuntimeEnvAgent")):
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
+
+
 def on_ray(jobs: list, work: Path, cpus: int, cpus_per_job: float) -> dict:
     import ray
 
@@ -73,6 +91,7 @@ def on_ray(jobs: list, work: Path, cpus: int, cpus_per_job: float) -> dict:
     t_start = time.perf_counter() - t0
     try:
         results = run_batch(jobs, out, cpus_per_job=cpus_per_job, progress=True)
+        service_cpu = ray_service_cpu_s()
     finally:
         ray.shutdown()
     wall = time.perf_counter() - t0
@@ -83,6 +102,7 @@ def on_ray(jobs: list, work: Path, cpus: int, cpus_per_job: float) -> dict:
         "in_flight": int(cpus // cpus_per_job),
         "wall": wall,
         "ray_start": t_start,
+        "service_cpu": service_cpu,
         "finished": sum(r.ok for r in results),
         "jobs": len(results),
         "workers": len({r.worker for r in results}),
@@ -101,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=4, help="views per object")
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--plain", type=int, default=2, help="objects reconstructed plainly, one after another")
+    ap.add_argument("--plain", type=int, default=3, help="objects reconstructed plainly, one after another")
     ap.add_argument("--cpus", type=int, default=os.cpu_count() or 1, help="CPUs of the local Ray")
     ap.add_argument("--cpus-per-job", default="2,1", help="comma list: one batch per value")
     ap.add_argument("--work", default="/tmp/popesfm_bench_batch")
@@ -113,26 +133,26 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     jobs = scenes(work, args.objects, args.views, args.width, args.height)
     load0 = os.getloadavg()[0]
+    secs = plain(jobs[: args.plain], work)  # first: its first job pays the imports, as a new process would
     runs = [on_ray(jobs, work, args.cpus, float(c)) for c in args.cpus_per_job.split(",")]
-    secs = plain(jobs[: args.plain], work)
     warm_plain = statistics.mean(secs[1:]) if len(secs) > 1 else secs[0]
     rows = [
         f"{args.objects} objects x {args.views} views at {args.width}x{args.height}, GT masks; local Ray of "
         f"{args.cpus} CPUs; load average {load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end",
         "",
         "| run | jobs in flight | finished | wall s | jobs / min | per job s (wall / jobs) | job s, first on a worker "
-        "(models load) / later | Ray start s | per job minus plain warm s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "(models load) / later | Ray start s | Ray services CPU s | per job minus plain warm s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
         f"| plain `reconstruct`, one process | 1 | {len(secs)}/{len(secs)} | {sum(secs):.1f} | "
         f"{60 * len(secs) / sum(secs):.2f} | {statistics.mean(secs):.1f} | {secs[0]:.1f} / "
-        f"{warm_plain:.1f} | - | - |",
+        f"{warm_plain:.1f} | - | - | - |",
     ]
     for r in runs:
         per_job = r["wall"] / r["jobs"]
         rows.append(
             f"| `run_batch`, --cpus-per-job {r['cpus_per_job']:g} | {r['in_flight']} | {r['finished']}/{r['jobs']} "
             f"| {r['wall']:.1f} | {60 * r['jobs'] / r['wall']:.2f} | {per_job:.1f} | {r['cold']:.1f} ({r['n_cold']}) / "
-            f"{r['warm']:.1f} | {r['ray_start']:.1f} | {per_job - warm_plain:+.1f} |"
+            f"{r['warm']:.1f} | {r['ray_start']:.1f} | {r['service_cpu']:.1f} | {per_job - warm_plain:+.1f} |"
         )
     rows += [
         "",

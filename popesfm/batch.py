@@ -45,8 +45,6 @@ from .sfm.outdir import is_output_folder
 from .sfm.pipeline import checked_config, reconstruct
 from .sfm.state import atomic_write_json
 
-log = logging.getLogger(__name__)
-
 SUMMARY_FIELDS = ("name", "status", "registered", "total", "points", "seconds", "reason")
 CSV_COLUMNS = ("name", "images", "prompt", "intrinsics", "masks")
 PROMPT_NAMES = ("prompt.png", "prompt.jpg", "prompt.jpeg")
