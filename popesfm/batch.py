@@ -384,11 +384,25 @@ def start_ray(address: str | None = None, num_cpus: int | None = None) -> bool:
                 **kw,
             )
         else:
+            _check_reachable(address)
             ray.init(address=address, **kw)
     except (ConnectionError, RuntimeError, ValueError) as exc:
-        where = f"the Ray cluster at {address}" if address else "a local Ray"
-        raise BatchError(f"cannot start {where}: {_first_line(exc)}") from None
+        what = f"connect to the Ray cluster at {address}" if address else "start a local Ray"
+        raise BatchError(f"cannot {what}: {_first_line(exc)}") from None
     return True
+
+
+def _check_reachable(address: str, timeout_s: float = 10.0) -> None:
+    """A ``HOST:PORT`` or ``ray://HOST:PORT`` address that answers a TCP connection (Ray itself keeps
+    retrying an unreachable one for minutes); ``auto`` is left to Ray."""
+    hostport = address.removeprefix("ray://")
+    if hostport == "auto" or ":" not in hostport:
+        return
+    host, port = hostport.rsplit(":", 1)
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except (OSError, ValueError) as exc:
+        raise ConnectionError(f"{hostport} does not answer ({getattr(exc, 'strerror', None) or exc})") from None
 
 
 def _slots(ray: Any, cpus_per_job: float, gpus_per_job: float) -> int:

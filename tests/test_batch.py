@@ -276,3 +276,13 @@ def test_existing_job_folder_needs_resume(batch_run, tmp_path):
 
     with pytest.raises(BatchError, match="pass --resume"):
         run_batch(read_jobs(batch_run["root"] / "jobs.csv"), batch_run["out"])
+
+
+@needs_ray
+def test_unreachable_cluster_is_one_line(tmp_path):
+    from popesfm.batch import run_batch
+
+    _case(tmp_path / "cases" / "a")
+    with pytest.raises(BatchError, match=r"cannot connect to the Ray cluster at 127\.0\.0\.1:1: .* does not answer"):
+        run_batch(read_jobs(tmp_path / "cases"), tmp_path / "out", address="127.0.0.1:1")
+    assert not (tmp_path / "out").exists()
