@@ -68,6 +68,20 @@ def _cache_file(cache_dir: Path, a: View, b: View) -> Path:
     return cache_dir / "matches" / f"{a.name}__{b.name}.npz"
 
 
+def cached_matches(cache_dir: Path, a: View, b: View) -> Matches | None:
+    """The cached matches of the pair (``a``, ``b``), ``None`` when there are none; a damaged entry is deleted
+    with a warning naming it, so the pair is matched again."""
+    path = _cache_file(cache_dir, a, b)
+    if not path.is_file():
+        return None
+    try:
+        return _load_matches(path)
+    except Exception as exc:
+        log.warning("cache file %s is damaged (%s); matching the pair again", path, type(exc).__name__)
+        path.unlink(missing_ok=True)
+        return None
+
+
 def match_views(
     matcher,
     a: View,
@@ -98,11 +112,10 @@ def match_views(
     every pair without ``object_centric`` (``mapper.use_background``: whole images).
     """
     path = _cache_file(cache_dir, a, b) if cache_dir is not None else None
-    if path is not None and path.is_file():
-        try:
-            return _load_matches(path)
-        except Exception as exc:  # damaged cache entry: recompute it
-            log.warning("cache file %s is damaged (%s); matching the pair again", path, type(exc).__name__)
+    if cache_dir is not None:
+        hit = cached_matches(cache_dir, a, b)
+        if hit is not None:
+            return hit
     if object_centric:
         ca, cb = a.crop(crop_size, enlarge), b.crop(crop_size, enlarge)
         best = 0.0

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..types import Matches
-from .matching import MatchStore, match_views, select_pairs
+from .matching import MatchStore, cached_matches, match_views, select_pairs
 from .run import ReconstructError, RunState
 from .state import read_cached_npz
 
@@ -79,12 +79,11 @@ def match_pairs(run: RunState) -> MatchStore:
     for n, (i, j) in enumerate(pairs):
         a, b = run.all[i], run.all[j]
         t = time.time()
-        # a damaged cache file is deleted here (with a warning), so the pair is matched again
-        cached = read_cached_npz(run.layout.cache / "matches" / f"{a.name}__{b.name}.npz") is not None
-        if not cached:
+        m = cached_matches(run.layout.cache, a, b)  # a damaged entry is deleted and matched again
+        if m is None:
             run.stage(f"match {n + 1}/{len(pairs)}", b.name)
             matcher = matcher or run.matcher
-        m = match_views(matcher, a, b, cache_dir=run.layout.cache, **mc.match_options())
+            m = match_views(matcher, a, b, cache_dir=run.layout.cache, **mc.match_options())
         turned += m.rotation != 0
         out[(i, j)] = m
         run.timed("match", t)
